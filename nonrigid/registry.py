@@ -1,0 +1,58 @@
+"""Plugin registry: matchers and back-ends are found through entry points.
+
+``nonrigid`` never imports ``diffpcr`` or ``ndp`` directly. A third party adds a matcher by
+declaring, in its own ``pyproject.toml``::
+
+    [project.entry-points."nonrigid.matchers"]
+    mymatcher = "mypkg.module:MyMatcher"
+
+Plugin classes are built as ``Plugin(options: dict, *, device: torch.device, seed: int)`` and
+must raise :class:`nonrigid.errors.InputError` for unknown or bad options.
+
+- Matcher: ``match(pair: PointCloudPair) -> Correspondences``
+- Backend: ``fit(pair: PointCloudPair, correspondences: Correspondences | None) -> Deformation``
+"""
+
+from __future__ import annotations
+
+from importlib import metadata
+from typing import Any
+
+import torch
+
+from .errors import InputError
+
+__all__ = ["MATCHER_GROUP", "BACKEND_GROUP", "available", "load_plugin", "build_matcher", "build_backend"]
+
+MATCHER_GROUP = "nonrigid.matchers"
+BACKEND_GROUP = "nonrigid.backends"
+
+
+def _entry_points(group: str) -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=group)}
+
+
+def available(group: str) -> list[str]:
+    """Sorted plugin names registered under ``group``."""
+    return sorted(_entry_points(group))
+
+
+def load_plugin(group: str, name: str) -> Any:
+    """The plugin class registered as ``name``; InputError naming the choices when unknown."""
+    eps = _entry_points(group)
+    if name not in eps:
+        kind = "matcher" if group == MATCHER_GROUP else "backend"
+        raise InputError(f"--{kind}", f"unknown {kind} {name!r}; available: {', '.join(sorted(eps)) or 'none'}")
+    return eps[name].load()
+
+
+def _build(group: str, name: str, options: dict, device: torch.device, seed: int) -> Any:
+    return load_plugin(group, name)(dict(options), device=torch.device(device), seed=int(seed))
+
+
+def build_matcher(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
+    return _build(MATCHER_GROUP, name, options or {}, device, seed)
+
+
+def build_backend(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
+    return _build(BACKEND_GROUP, name, options or {}, device, seed)
