@@ -1,0 +1,1 @@
+"""Geometry operations: pure torch functions with documented shapes."""
