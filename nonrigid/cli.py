@@ -1,0 +1,255 @@
+"""The command line: ``nonrigid <command> ...`` == ``python run_pipeline.py <command> ...``.
+
+Exit codes: 0 success; 2 bad input or usage (one line on stderr naming the file and the problem,
+no traceback unless ``--debug``); 1 an internal failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import warnings
+from pathlib import Path
+
+from .errors import InputError
+
+__all__ = ["main", "build_parser"]
+
+log = logging.getLogger("nonrigid")
+
+
+def _common(debug_only: bool = False) -> argparse.ArgumentParser:
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("--quiet", action="store_true", help="no progress bars or summaries")
+    parent.add_argument("--debug", action="store_true", help="show tracebacks")
+    if debug_only:
+        return parent
+    parent.add_argument("--out", default=None, help="output folder")
+    parent.add_argument("--config", default=None, help="YAML config file (merged over the defaults)")
+    parent.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, dotted keys, e.g. backend.levels=9 (repeatable)")
+    parent.add_argument("--matcher", default=None, help="matcher plugin (none, gt, lepard-file, ...)")
+    parent.add_argument("--backend", default=None, help="back-end plugin (ndp, rigid, identity, idw)")
+    parent.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    parent.add_argument("--device", default=None, help="cpu or cuda")
+    return parent
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = _common()
+    parser = argparse.ArgumentParser(prog="nonrigid", description="Non-rigid point cloud and mesh registration.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+
+    p = sub.add_parser("run", parents=[common], help="register one pair")
+    p.add_argument("--source", help="source mesh or cloud (.ply .obj .off .stl .pcd .xyz .npy .txt)")
+    p.add_argument("--target", help="target mesh or cloud")
+    p.add_argument("--pair", help="a 4DMatch .npz pair instead of --source/--target")
+    p.add_argument("--out-mesh", default=None, help="name of the warped mesh file: .ply (default), .obj, .glb")
+    p.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("eval", parents=[common], help="evaluate a folder of 4DMatch-format pairs (resumable)")
+    p.add_argument("--data", required=True, help="folder (searched recursively), glob or .npz")
+    p.add_argument("--manifest", default=None, help="text file of pair names to keep (e.g. 4DMatch-F)")
+    p.add_argument("--retry-failed", action="store_true", help="rerun pairs recorded as errors")
+    p.add_argument("--limit", type=int, default=None, help="only the first N pairs (sorted)")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("filter", parents=[common], help="4DMatch-F: drop near-rigid pairs")
+    p.add_argument("--data", required=True, help="folder, glob or .npz of 4DMatch pairs")
+    p.add_argument("--stat", default=None, choices=["mean", "median", "p90"], help="residual statistic")
+    p.add_argument("--threshold", type=float, default=None, help="keep a pair when stat >= this (metres)")
+    p.add_argument("--manifest", default=None, help="explicit list of pair names: keep exactly these")
+    p.set_defaults(func=cmd_filter)
+
+    p = sub.add_parser("warp", parents=[common], help="apply a saved deformation to points or a mesh")
+    p.add_argument("--deformation", required=True, help="deformation.pt written by run")
+    p.add_argument("--input", required=True, help="mesh or cloud to warp")
+    p.add_argument("--output", default=None, help="output file (default: <out>/warped_<input name>)")
+    p.set_defaults(func=cmd_warp)
+
+    p = sub.add_parser("demo", parents=[common], help="the whole pipeline on the bundled sample pair")
+    p.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", parents=[common], help="performance benchmarks -> bench.json")
+    p.add_argument("--repeats", type=int, default=3, help="repeats per measurement (median reported)")
+    p.add_argument("--testdata", default=None, help="folder of the real test data (default ../shared/testdata)")
+    p.add_argument("--only", action="append", default=[], help="run only these benchmarks (ndp, ...)")
+    p.set_defaults(func=cmd_bench)
+
+    try:  # synth/convert live in their own module; the CLI works without them
+        from .synth.cli import register as register_synth
+    except ImportError:
+        register_synth = None
+    if register_synth is not None:
+        register_synth(sub, common)
+    return parser
+
+
+def _config(args, base: dict | None = None) -> dict:
+    from .pipeline import resolve_config
+
+    return resolve_config(args.config, args.overrides, matcher=args.matcher, backend=args.backend,
+                          seed=args.seed, device=args.device, base=base)
+
+
+def _print(args, text: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(text)
+
+
+def _format_metrics(metrics: dict | None) -> str:
+    if not metrics:
+        return "no ground truth"
+    parts = [f"EPE {metrics['EPE']:.4f} m" if metrics.get("EPE") is not None else "EPE n/a"]
+    for key in ("AccS", "AccR", "Outlier", "IR", "NFMR"):
+        if metrics.get(key) is not None:
+            parts.append(f"{key} {metrics[key]:.1f}%")
+    return ", ".join(parts)
+
+
+def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None, preview=True) -> dict:
+    from .pipeline import Pipeline, ensure_writable_dir, export_result
+
+    ensure_writable_dir(out)  # fail before any work
+    pipeline = Pipeline(config)
+    loaded = pipeline.load(source, target, pair)
+    result = pipeline.run(loaded)
+    if args.__dict__.get("out_mesh"):
+        config.setdefault("export", {})["mesh_name"] = args.out_mesh
+    if not preview:
+        config.setdefault("export", {})["preview"] = False
+    export_result(result, out, config)
+    return {"result": result, "pair": loaded}
+
+
+def cmd_run(args) -> int:
+    config = _config(args)
+    out = Path(args.out or "out/run")
+    if args.out_mesh is not None and Path(args.out_mesh).name != args.out_mesh:
+        raise InputError("--out-mesh", "give a file name; the folder is --out")
+    done = _run_one(args, config, out, args.source, args.target, args.pair, preview=not args.no_preview)
+    result = done["result"]
+    seconds = sum(result.timings.values())
+    _print(args, f"{result.pair.name}: {_format_metrics(result.metrics)}; chamfer "
+                 f"{result.diagnostics['chamfer_before']:.4f} -> {result.diagnostics['chamfer_after']:.4f} m; "
+                 f"{seconds:.1f} s; wrote {out}/")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import demo_pair_path
+
+    config = _config(args)
+    out = Path(args.out or "out/demo")
+    done = _run_one(args, config, out, pair=str(demo_pair_path()), preview=not args.no_preview)
+    result = done["result"]
+    before = float(result.pair.gt_flow.norm(dim=1).mean())
+    after = result.metrics["EPE"]
+    _print(args, f"demo: EPE {before * 1000:.1f} mm before -> {after * 1000:.1f} mm after "
+                 f"({config['matcher']['name']} + {config['backend']['name']}, "
+                 f"{sum(result.timings.values()):.1f} s); outputs in {out}/")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .evaluation import run_eval
+
+    config = _config(args)
+    out = Path(args.out or "out/eval")
+    summary = run_eval(args.data, config, out, manifest=args.manifest, retry_failed=args.retry_failed,
+                       progress=not args.quiet, limit=args.limit)
+    ok = summary["pairs"] - summary["failed"]
+    _print(args, f"eval: {ok}/{summary['pairs']} pairs ok; {_format_metrics(summary)}; "
+                 f"{summary['seconds_per_pair'] or 0:.2f} s/pair; wrote {out}/summary.json")
+    return 0 if ok > 0 else 1
+
+
+def cmd_filter(args) -> int:
+    from .config import build_dataclass
+    from .fourdmatch import (FilterConfig, confusion, filter_pairs, find_pairs, manifest_hash, read_manifest,
+                             select_by_manifest, summarize_residuals)
+    from .fsutil import write_json, write_text
+    from .pipeline import ensure_writable_dir
+
+    values = {k: v for k, v in (("stat", args.stat), ("threshold", args.threshold)) if v is not None}
+    cfg = build_dataclass(FilterConfig, values, "filter")
+    out = ensure_writable_dir(args.out or "out/filter")
+    refs = find_pairs(args.data)
+    rows = filter_pairs(refs, cfg, progress=not args.quiet)
+    report: dict = {"data": str(args.data), "criterion": {"stat": cfg.stat, "threshold_m": cfg.threshold},
+                    "pairs": len(rows), "residuals": summarize_residuals(rows), "rows": rows}
+    if args.manifest:
+        names = read_manifest(args.manifest)
+        kept = [r.name for r in select_by_manifest(refs, names, args.manifest)]
+        report["manifest"] = {"path": args.manifest, "hash": manifest_hash(names), "agreement": confusion(rows, names)}
+    else:
+        kept = [r["pair"] for r in rows if r["kept"]]
+    report["kept"] = len(kept)
+    write_text(out / "manifest.txt", "".join(name + "\n" for name in kept))
+    write_json(out / "filter_report.json", report)
+    _print(args, f"filter: kept {len(kept)} of {len(rows)} pairs; wrote {out}/manifest.txt")
+    return 0
+
+
+def cmd_warp(args) -> int:
+    import torch
+
+    from .export import write_geometry
+    from .io import read_geometry
+    from .pipeline import ensure_writable_dir
+    from .types import load_deformation
+
+    path = Path(args.deformation)
+    if not path.is_file():
+        raise InputError(path, "deformation file not found")
+    try:
+        deformation = load_deformation(path, map_location=args.device or "cpu")
+    except (ValueError, RuntimeError, EOFError, OSError) as exc:
+        raise InputError(path, f"not a readable deformation ({str(exc).splitlines()[0]})") from None
+    geometry = read_geometry(args.input)
+    output = Path(args.output) if args.output else Path(args.out or "out/warp") / f"warped_{Path(args.input).name}"
+    ensure_writable_dir(output.parent)
+    with torch.no_grad():
+        warped = deformation.warp(torch.as_tensor(geometry.points, device=args.device or "cpu"))
+    write_geometry(output, warped.cpu().numpy(), geometry.mesh)
+    _print(args, f"warp: {len(geometry.points)} points -> {output}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    config = _config(args)
+    results = run_bench(config, out=Path(args.out or "."), repeats=args.repeats, testdata=args.testdata,
+                        only=args.only, quiet=args.quiet)
+    _print(args, json.dumps(results, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False)
+    logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s: %(message)s")
+    if getattr(args, "quiet", False):
+        warnings.simplefilter("ignore")
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        if debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if debug:
+            raise
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        print(f"internal error: {type(exc).__name__}: {first} (rerun with --debug for the traceback)", file=sys.stderr)
+        return 1

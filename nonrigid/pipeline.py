@@ -1,0 +1,337 @@
+"""The staged pipeline: load → match → deform → interpolate → evaluate → export.
+
+Stages are plain functions over typed values; :class:`Pipeline` calls them in order, times each
+one and keeps the matcher (which may hold network weights) across pairs.
+
+Configuration is one nested dict (YAML-compatible), resolved from the code defaults below, an
+optional ``--config`` file and ``--set dotted.key=value`` overrides::
+
+    matcher: {name: none, ...options of that matcher}
+    backend: {name: ndp, ...options of that back-end}
+    seed: 0
+    device: cpu
+    io: {max_points: 30000, gt: auto}
+    eval: {...thresholds}
+    export: {...}
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import platform
+import sys
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from . import __version__
+from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
+from .errors import InputError
+from .fsutil import write_json
+from .io import load_pair, pair_seed
+from .registry import build_backend, build_matcher
+from .types import Correspondences, PointCloudPair, RegistrationResult
+
+__all__ = [
+    "DEFAULT_CONFIG",
+    "IOConfig",
+    "EvalConfig",
+    "ExportConfig",
+    "resolve_config",
+    "Pipeline",
+    "evaluate",
+    "export_result",
+    "ensure_writable_dir",
+    "environment_versions",
+]
+
+DEFAULT_CONFIG: dict = {
+    "matcher": {"name": "none"},
+    "backend": {"name": "ndp"},
+    "seed": 0,
+    "device": "cpu",
+    "io": {"max_points": 30000, "gt": "auto"},
+    "eval": {},
+    "export": {},
+}
+
+
+@dataclass
+class IOConfig:
+    max_points: Optional[int] = 30000
+    """Random cap on points per cloud for 4DMatch pairs (flow subsampled with the same indices)."""
+    gt: str = "auto"
+    """Two input files: 'auto' = index-aligned ground truth when both are meshes with identical
+    faces (a mesh sequence), 'index' = always (equal counts), 'none' = never."""
+
+
+@dataclass
+class EvalConfig:
+    acc_strict: float = 0.025
+    """AccS threshold, metres and relative (OR), ndp.md §5."""
+    acc_relaxed: float = 0.05
+    """AccR threshold, metres and relative (OR)."""
+    outlier: float = 0.3
+    """Outlier: relative error above this."""
+    match_thresh: float = 0.04
+    """IR and NFMR success radius in metres (ndp.md §6)."""
+    nfmr_radius: float = 0.1
+    """NFMR interpolation: anchors beyond this count as 1e10 away."""
+
+
+@dataclass
+class ExportConfig:
+    preview: bool = True
+    """Render preview.png off-screen with pyvista."""
+    mesh_name: str = "warped_source.ply"
+    """File name (and so format: .ply .obj .glb ...) of the warped source."""
+
+
+def resolve_config(
+    config_file: str | os.PathLike | None = None,
+    overrides: tuple[str, ...] | list[str] = (),
+    *,
+    matcher: str | None = None,
+    backend: str | None = None,
+    seed: int | None = None,
+    device: str | None = None,
+    base: dict | None = None,
+) -> dict:
+    """Defaults ← ``base`` ← config file ← command-line flags ← ``--set`` overrides, validated."""
+    config = copy.deepcopy(DEFAULT_CONFIG)
+    if base:
+        config = deep_merge(config, base)
+    if config_file is not None:
+        config = deep_merge(config, load_yaml(config_file))
+    for key, value in (("seed", seed), ("device", device)):
+        if value is not None:
+            config[key] = value
+    if matcher is not None:
+        config["matcher"] = {"name": matcher} if config["matcher"].get("name") != matcher else config["matcher"]
+    if backend is not None:
+        config["backend"] = {"name": backend} if config["backend"].get("name") != backend else config["backend"]
+    apply_overrides(config, overrides)
+    unknown = sorted(set(config) - set(DEFAULT_CONFIG))
+    if unknown:
+        raise InputError("--config/--set", f"unknown top-level key(s): {', '.join(unknown)}")
+    for section in ("matcher", "backend"):
+        if not isinstance(config[section], dict) or not config[section].get("name"):
+            raise InputError("--config/--set", f"{section} must be a mapping with a 'name'")
+    if config["device"] not in ("cpu", "cuda") and not str(config["device"]).startswith("cuda:"):
+        raise InputError("--device", f"expected cpu or cuda, got {config['device']!r}")
+    if str(config["device"]).startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device", "CUDA was asked for but torch sees no CUDA device")
+    if not isinstance(config["seed"], int):
+        raise InputError("--seed", f"expected an integer, got {config['seed']!r}")
+    # Type-check the pipeline's own sections now, so bad values fail before any work.
+    build_dataclass(IOConfig, config["io"], "io")
+    build_dataclass(EvalConfig, config["eval"], "eval")
+    build_dataclass(ExportConfig, config["export"], "export")
+    return config
+
+
+def _plugin_options(section: dict) -> dict:
+    return {k: v for k, v in section.items() if k != "name"}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class Pipeline:
+    """Runs the stages for one pair at a time with a resolved ``config`` (see :func:`resolve_config`)."""
+
+    def __init__(self, config: dict) -> None:
+        self.config = config
+        self.device = torch.device(config["device"])
+        self.io_cfg = build_dataclass(IOConfig, config["io"], "io")
+        self.eval_cfg = build_dataclass(EvalConfig, config["eval"], "eval")
+        self.matcher_name = config["matcher"]["name"]
+        self.backend_name = config["backend"]["name"]
+        self.matcher = build_matcher(self.matcher_name, _plugin_options(config["matcher"]),
+                                     device=self.device, seed=config["seed"])
+        # Fail on bad back-end options now rather than after matching.
+        build_backend(self.backend_name, _plugin_options(config["backend"]), device=self.device, seed=config["seed"])
+
+    def load(self, source=None, target=None, pair=None) -> PointCloudPair:
+        return load_pair(source, target, pair, max_points=self.io_cfg.max_points, seed=self.config["seed"],
+                         gt=self.io_cfg.gt)
+
+    def run(self, pair: PointCloudPair, seed: int | None = None) -> RegistrationResult:
+        """match → deform → interpolate → evaluate. ``seed`` defaults to the config's seed."""
+        seed = self.config["seed"] if seed is None else seed
+        torch.manual_seed(seed)
+        pair = pair.to(self.device)
+        timings: dict[str, float] = {}
+        diagnostics: dict = {"seed": seed}
+
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            corr = self.matcher.match(pair)
+        _sync(self.device)
+        timings["match"] = time.perf_counter() - t0
+        uses_matches = getattr(self.matcher, "produces_matches", True)
+        diagnostics["num_correspondences"] = len(corr)
+
+        t0 = time.perf_counter()
+        backend = build_backend(self.backend_name, _plugin_options(self.config["backend"]), device=self.device, seed=seed)
+        deformation = backend.fit(pair, corr if uses_matches else None)
+        _sync(self.device)
+        timings["deform"] = time.perf_counter() - t0
+        diagnostics["backend"] = dict(getattr(deformation, "diagnostics", {}))
+
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            flow = deformation.warp(pair.src) - pair.src
+        _sync(self.device)
+        timings["interpolate"] = time.perf_counter() - t0
+        if not torch.isfinite(flow).all():
+            raise RuntimeError(f"{pair.name}: the fitted deformation produced non-finite flow")
+
+        t0 = time.perf_counter()
+        metrics = evaluate(pair, flow, corr if uses_matches else None, self.eval_cfg)
+        timings["evaluate"] = time.perf_counter() - t0
+        from .metrics import chamfer_l1
+
+        diagnostics["chamfer_before"] = float(chamfer_l1(pair.src, pair.tgt))
+        diagnostics["chamfer_after"] = float(chamfer_l1(pair.src + flow, pair.tgt))
+        return RegistrationResult(pair=pair, correspondences=corr, deformation=deformation, flow=flow,
+                                  metrics=metrics, timings=timings, diagnostics=diagnostics)
+
+
+def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspondences],
+             cfg: EvalConfig | None = None) -> Optional[dict]:
+    """The paper's metrics when the pair has ground truth, else None.
+
+    Returns ``{EPE, AccS, AccR, Outlier, vis: {...} | None, occ: {...} | None, IR, NFMR,
+    num_correspondences}`` with EPE in metres and the rest in percent; IR/NFMR are None without
+    correspondences.
+    """
+    from .metrics import coarse_gt_target, inlier_ratio, nfmr, registration_metrics
+
+    cfg = cfg or EvalConfig()
+    if not pair.has_gt:
+        return None
+    gt_flow = pair.gt_flow
+    sub = registration_metrics(flow, gt_flow, pair.vis_mask)  # full / vis / occ
+    out: dict = dict(sub["full"])
+    out["vis"], out["occ"] = sub["vis"], sub["occ"]
+    out["IR"] = out["NFMR"] = None
+    out["num_correspondences"] = 0 if corr is None else len(corr)
+    if corr is not None:
+        rot, trans = pair.gt_rigid()
+        gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
+        out["IR"] = inlier_ratio(corr.src_points, corr.tgt_points, gt_tgt, thresh=cfg.match_thresh)
+        idx = pair.metric_index if pair.metric_index is not None else torch.arange(pair.src.shape[0], device=pair.src.device)
+        query = pair.src[idx]
+        out["NFMR"] = nfmr(corr.src_points, corr.tgt_points, query, pair.gt_warp(query, pair.gt_s2t_flow[idx]),
+                           thresh=cfg.match_thresh, radius=cfg.nfmr_radius)
+    return out
+
+
+def ensure_writable_dir(path: str | os.PathLike) -> Path:
+    """Create ``path`` if needed and prove it is writable; InputError otherwise."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise InputError(path, f"output folder cannot be written ({exc.strerror or exc})") from None
+    return path
+
+
+def environment_versions() -> dict:
+    versions = {"nonrigid": __version__, "python": platform.python_version(), "torch": torch.__version__,
+                "numpy": np.__version__, "platform": platform.platform()}
+    for module in ("scipy", "open3d", "trimesh", "pyvista"):
+        mod = sys.modules.get(module)
+        if mod is not None:
+            versions[module] = getattr(mod, "__version__", "?")
+    return versions
+
+
+def export_result(result: RegistrationResult, out_dir: str | os.PathLike, config: dict,
+                  export_cfg: ExportConfig | None = None, extra_report: dict | None = None) -> dict:
+    """Write every artefact of ``run`` into ``out_dir`` (each file atomically). Returns name -> path."""
+    from .export import write_correspondences, write_flow, write_geometry
+
+    export_cfg = export_cfg or build_dataclass(ExportConfig, config.get("export", {}), "export")
+    out_dir = ensure_writable_dir(out_dir)
+    pair = result.pair
+    warped = result.warped_src.detach().cpu()
+    written: dict[str, str] = {}
+    t0 = time.perf_counter()
+
+    mesh_path = out_dir / export_cfg.mesh_name
+    written["warped_source"] = str(write_geometry(mesh_path, warped.numpy(), pair.src_mesh))
+    flow_path = out_dir / "flow.npy"
+    write_flow(flow_path, result.flow.detach().cpu().numpy())
+    written["flow"] = str(flow_path)
+    corr_path = out_dir / "correspondences.npz"
+    write_correspondences(corr_path, _cpu_corr(result.correspondences), pair=pair.name,
+                          matcher=config["matcher"]["name"])
+    written["correspondences"] = str(corr_path)
+    deformation_path = out_dir / "deformation.pt"
+    result.deformation.save(deformation_path)
+    written["deformation"] = str(deformation_path)
+    if result.metrics is not None:
+        write_json(out_dir / "metrics.json", result.metrics)
+        written["metrics"] = str(out_dir / "metrics.json")
+
+    preview_note = "disabled"
+    if export_cfg.preview:
+        from .viz import render_preview
+
+        errors = None
+        if pair.has_gt:
+            errors = (result.flow - pair.gt_flow).norm(dim=1).detach().cpu().numpy()
+        try:
+            render_preview(out_dir / "preview.png", pair.src.cpu().numpy(), pair.tgt.cpu().numpy(), warped.numpy(),
+                           src_faces=None if pair.src_mesh is None else pair.src_mesh.faces,
+                           tgt_faces=None if pair.tgt_mesh is None else pair.tgt_mesh.faces,
+                           errors=errors, title=pair.name)
+            written["preview"] = str(out_dir / "preview.png")
+            preview_note = "written"
+        except RuntimeError as exc:  # no OpenGL at all: say so, do not fail the registration
+            preview_note = f"skipped: {exc}"
+            warnings.warn(f"preview skipped: {exc}")
+    timings = dict(result.timings)
+    timings["export"] = time.perf_counter() - t0
+
+    report = {
+        "pair": pair.name,
+        "inputs": {k: v for k, v in pair.meta.items() if isinstance(v, (str, int, float, bool))},
+        "config": config,
+        "seed": result.diagnostics.get("seed", config["seed"]),
+        "device": str(pair.src.device),
+        "versions": environment_versions(),
+        "timings_s": timings,
+        "diagnostics": {**result.diagnostics, "num_src_points": int(pair.src.shape[0]),
+                        "num_tgt_points": int(pair.tgt.shape[0]), "preview": preview_note},
+        "metrics": result.metrics,
+        "outputs": written,
+    }
+    if extra_report:
+        report.update(extra_report)
+    write_json(out_dir / "report.json", report)
+    written["report"] = str(out_dir / "report.json")
+    return written
+
+
+def _cpu_corr(corr: Correspondences) -> Correspondences:
+    return Correspondences(corr.src_idx.cpu(), corr.tgt_idx.cpu(), corr.src_points.cpu(), corr.tgt_points.cpu(),
+                           corr.confidence.cpu(), dict(corr.meta))
+
+
+def pair_run_seed(name: str, seed: int) -> int:
+    """The seed used for one pair inside ``eval``: derived from its name, independent of order."""
+    return pair_seed(name, seed) % (2**31)
