@@ -97,6 +97,8 @@ def _read_mesh(path: Path) -> LoadedGeometry:
         raise InputError(path, f"cannot be read as a mesh ({type(exc).__name__}: {exc})") from None
     if isinstance(loaded, trimesh.Scene):
         geoms = list(loaded.geometry.values())
+        if not geoms:
+            raise InputError(path, "mesh has no vertices")
         if len(geoms) != 1:
             raise InputError(path, f"holds {len(geoms)} geometries; expected exactly one mesh or cloud")
         loaded = geoms[0]

@@ -1,0 +1,42 @@
+"""Small synthetic inputs for tests (written by the tests themselves; no shipped data)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nonrigid.io import save_4dmatch_npz
+
+
+def rotation_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def smooth_flow(points: np.ndarray, amplitude: float = 0.05) -> np.ndarray:
+    """A smooth non-rigid displacement field (a bend along z plus a gentle wave)."""
+    x, y, z = points.T
+    return amplitude * np.stack([np.sin(2.0 * z), 0.5 * np.cos(2.0 * x), 0.3 * np.sin(3.0 * y)], axis=1)
+
+
+def sphere_points(n: int, rng: np.random.Generator, radius: float = 0.4) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def make_pair_npz(path: Path, n: int = 400, seed: int = 0, amplitude: float = 0.05, angle: float = 0.3,
+                  visible: float = 0.8) -> Path:
+    """A 4DMatch-format pair: sphere source, smooth flow, rigid motion, target = moved points (shuffled)."""
+    rng = np.random.default_rng(seed)
+    src = sphere_points(n, rng)
+    flow = smooth_flow(src, amplitude)
+    rot, trans = rotation_z(angle), np.array([0.1, -0.05, 0.2])
+    moved = (src + flow) @ rot.T + trans
+    num_vis = int(visible * n)
+    order = rng.permutation(n)
+    tgt = moved[order[:num_vis]]  # only the visible part is seen by the target camera
+    corr = np.stack([order[:num_vis], np.arange(num_vis)], axis=1)
+    metric_index = np.sort(order[: num_vis // 2])
+    return save_4dmatch_npz(path, s_pc=src, t_pc=tgt, s2t_flow=flow, rot=rot, trans=trans,
+                            correspondences=corr, metric_index=metric_index, s_overlap_rate=visible)
