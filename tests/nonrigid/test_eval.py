@@ -1,0 +1,64 @@
+import json
+
+import pytest
+
+from nonrigid.evaluation import read_results, run_eval
+from nonrigid.pipeline import resolve_config
+from tests.helpers import make_pair_npz
+
+
+@pytest.fixture
+def folder(tmp_path):
+    root = tmp_path / "split" / "4DMatch"
+    for seq in ("bear", "cat"):
+        for k in range(2):
+            make_pair_npz(root / seq / f"cam1_000{k}_cam2_001{k}.npz", n=200, seed=k + 10 * len(seq))
+    return root
+
+
+def test_eval_writes_rows_and_summary(folder, tmp_path):
+    cfg = resolve_config(matcher="gt", backend="rigid")
+    summary = run_eval(str(folder), cfg, tmp_path / "out", progress=False)
+    rows = read_results(tmp_path / "out" / "results.jsonl")
+    assert [r["pair"] for r in rows] == sorted(r["pair"] for r in rows)
+    assert rows[0]["pair"] == "bear/cam1_0000_cam2_0010.npz"
+    assert summary["pairs"] == 4 and summary["failed"] == 0
+    for key in ("EPE", "AccS", "AccR", "Outlier", "vis", "occ", "IR", "NFMR", "seconds_per_pair", "matcher",
+                "backend", "config"):
+        assert key in summary
+    assert summary["IR"] == pytest.approx(100.0)
+    on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert on_disk["pairs"] == 4
+
+
+def test_eval_resumes_without_repeating_or_losing_rows(folder, tmp_path):
+    cfg = resolve_config(backend="identity")
+    out = tmp_path / "out"
+    run_eval(str(folder), cfg, out, progress=False, limit=2)  # "killed" after two pairs
+    with open(out / "results.jsonl", "a") as fh:
+        fh.write('{"pair": "cat/cam1_0000_cam2_0010.npz", "sta')  # torn line from a kill mid-write
+    summary = run_eval(str(folder), cfg, out, progress=False)
+    rows = read_results(out / "results.jsonl")
+    names = [r["pair"] for r in rows]
+    assert len(names) == 4 and len(set(names)) == 4
+    assert summary["pairs"] == 4 and summary["failed"] == 0
+    first = (out / "results.jsonl").read_text()
+    run_eval(str(folder), cfg, out, progress=False)  # nothing left to do: file unchanged
+    assert (out / "results.jsonl").read_text() == first
+
+
+def test_eval_records_failed_pair_and_goes_on(folder, tmp_path):
+    (folder / "cat" / "cam1_0009_cam2_0019.npz").write_bytes(b"broken")
+    summary = run_eval(str(folder), resolve_config(backend="identity"), tmp_path / "o", progress=False)
+    rows = read_results(tmp_path / "o" / "results.jsonl")
+    failed = [r for r in rows if r["status"] == "error"]
+    assert len(failed) == 1 and "not a valid .npz" in failed[0]["error"]
+    assert summary["failed"] == 1 and summary["pairs"] == 5
+
+
+def test_eval_manifest_selects_pairs(folder, tmp_path):
+    manifest = tmp_path / "keep.txt"
+    manifest.write_text("# 4DMatch-F\nbear/cam1_0001_cam2_0011.npz\ncat/cam1_0000_cam2_0010.npz\n")
+    summary = run_eval(str(folder), resolve_config(backend="identity"), tmp_path / "o", manifest=str(manifest),
+                       progress=False)
+    assert summary["pairs"] == 2 and "manifest_hash" in summary
