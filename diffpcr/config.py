@@ -8,7 +8,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-__all__ = ["BackboneConfig"]
+__all__ = [
+    "BackboneConfig", "TransformerConfig", "DenoiserConfig", "DiffusionConfig", "SamplerConfig",
+    "CorrespondenceConfig", "LossConfig", "TrainConfig", "DiffPCRConfig", "presets", "from_dict", "to_dict",
+    "validate", "with_compat_official",
+]
 
 
 @dataclass
@@ -35,3 +39,309 @@ class BackboneConfig:
     """Per-level cap on radius neighbours; None = calibrate from data."""
     max_points: int = 30000
     """Cap on input points per cloud (random subset above it)."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Everything below is owned by diffpcr-core; the backbone helper edits only the BackboneConfig body above.
+
+
+def _lepard_layers() -> list[str]:
+    return ["self", "cross", "positioning", "self", "cross"]
+
+
+@dataclass
+class TransformerConfig:
+    """The Lepard-style repositioning transformer and its matching heads (diffpcr.md §3–§7)."""
+
+    feature_dim: int = 528
+    """Feature width d; must equal ``BackboneConfig.feature_dim`` (divisible by 6 and by ``n_heads``)."""
+    n_heads: int = 4
+    """Attention heads; the per-head logit scale is √(d/H) (diffpcr.md §12 #10, official)."""
+    layer_types: list[str] = field(default_factory=_lepard_layers)
+    """Layer sequence: "self", "cross" (attention) and "positioning" (matching head → soft Procrustes →
+    re-encode the source positions)."""
+    rotary_voxel: float = 0.04
+    """Voxel size s_vox (metres) that positions are divided by before the rotary encoding (§4)."""
+    rotary_base: float = 10000.0
+    """Frequency base of the rotary encoding: ω_k = base^(−2k/D), D = d/3."""
+    sinkhorn_iters: int = 3
+    """Log-domain Sinkhorn iterations of every matching head (§6)."""
+    dustbin_init: float = 1.0
+    """Initial value of each matching head's learnable dustbin score α (§6)."""
+    max_condition_num: float = 40.0
+    """Soft-Procrustes gate: a fit with σ_max/σ_min ≥ this is replaced by the identity (§7; 0 = never warp)."""
+    topk_sample_rate: float = 1.0
+    """K = int(max(N, M) · rate) entries of the matrix feed the soft Procrustes (§7, §12 #6)."""
+    procrustes_weight_eps: float = 1e-4
+    """Weights are normalised by (Σ|w| + eps) before the weighted Kabsch (§7)."""
+    compat_official: bool = False
+    """True: the shipped code's matching head (W_P on both sides, logit scale 1/d; §12 #8, #9). False: the
+    paper's separate W_P, W_Q and 1/√d."""
+
+
+@dataclass
+class DenoiserConfig:
+    """The denoising module g_θ (paper Algorithm 1; diffpcr.md §8)."""
+
+    feature_dim: int = 528
+    """Feature width d; must equal ``BackboneConfig.feature_dim``."""
+    n_heads: int = 4
+    """Attention heads."""
+    n_layers: int = 6
+    """Attention layers, alternating self, cross, self, cross, … (paper: 6)."""
+    rotary_voxel: float = 0.04
+    """Voxel size s_vox (metres) of the rotary encoding of the warped source and the target nodes."""
+    rotary_base: float = 10000.0
+    """Frequency base of the rotary encoding."""
+    sinkhorn_iters: int = 3
+    """Iterations of both Sinkhorn projections (input E^t and output logits)."""
+    dustbin_init: float = 1.0
+    """Initial dustbin score; one parameter shared by the input and the output projection (as official)."""
+    max_condition_num: float = 40.0
+    """Condition-number gate of the soft Procrustes on Sinkhorn(E^t) (§7)."""
+    topk_sample_rate: float = 1.0
+    """K = int(max(N, M) · rate) top entries of Sinkhorn(E^t) feed the soft Procrustes."""
+    procrustes_weight_eps: float = 1e-4
+    """Weight normaliser eps of the soft Procrustes."""
+    use_timestep: bool = True
+    """Condition on t (paper g_θ(E^t, t, C)): sinusoidal embedding (width d) → 2-layer MLP → added to both
+    streams before each layer (§12 #1). False = the official network, which ignores t."""
+    timestep_base: float = 10000.0
+    """Frequency base of the sinusoidal timestep embedding."""
+    compat_official: bool = False
+    """True: shared W_P and 1/d logits (§12 #8, #9) and sigmoid(E^t) as the Sinkhorn input in training only
+    (§12 #2). False: separate W_Q, 1/√d, identity input transform in training and sampling."""
+
+
+@dataclass
+class DiffusionConfig:
+    """Forward process and training-time noising (diffpcr.md §9)."""
+
+    num_steps: int = 1000
+    """T, the number of diffusion steps (indices t = 0..T−1)."""
+    cosine_s: float = 0.008
+    """Offset s of the cosine schedule."""
+    max_beta: float = 0.999
+    """Upper clip of β_t."""
+    t_per_sample: bool = True
+    """Draw t ~ U{0..T−1} per batch element (paper, §12 #12); False = one t for the whole batch (official)."""
+
+
+@dataclass
+class SamplerConfig:
+    """Reverse (DDIM) sampling at inference (paper Algorithm 3; diffpcr.md §9, §12 #3–#5)."""
+
+    steps: int = 20
+    """S, the number of denoiser calls; timesteps int(linspace(0, start, S+1)) reversed."""
+    eta: float = 0.0
+    """DDIM η ∈ [0, 1]; 0 = deterministic (default; the paper reports it slightly better), 1 = official."""
+    init: str = "gaussian"
+    """E^T: "gaussian" (N(0, I)) or "backbone" (the Lepard-head matrix used as E^T)."""
+    start_step: int | None = None
+    """τ_0, the first timestep of the reverse chain (None = T−1); useful with init = "backbone"."""
+    compat_official: bool = False
+    """True: noise z is added at the last step too and the output is sigmoid(E_final) (the shipped code);
+    False: z = 0 at the last step and the output is the last Ê_0 (paper)."""
+
+
+@dataclass
+class CorrespondenceConfig:
+    """Coarse correspondences from the final matrix (diffpcr.md §11, §12 #5)."""
+
+    threshold: float = 0.2
+    """Keep entries of Ê_0 above this (the official sigmoid(E) > 0.55 is E > logit(0.55) ≈ 0.2007)."""
+    mutual: bool = True
+    """Keep only entries that are both the row maximum and the column maximum."""
+
+
+@dataclass
+class LossConfig:
+    """Training losses (diffpcr.md §10, §12 #11): L = w_M·L_M + w_W·L_W + w_S·L_simple."""
+
+    focal_alpha: float = 0.25
+    """Focal α."""
+    focal_gamma: float = 2.0
+    """Focal γ."""
+    focal_eps: float = 1e-6
+    """Predictions are clamped to [eps, 1 − eps] before the logarithms."""
+    focal_balanced: bool = False
+    """True: α on positives and (1 − α) on negatives; False: α on both terms (official)."""
+    matching_weight: float = 1.0
+    """w_M, weight of the focal loss on the Lepard-head matrix."""
+    warp_weight: float = 0.1
+    """w_W, weight of the warping loss L_W (official 4DMatch 0.1; paper writes an unweighted sum)."""
+    simple_weight: float = 1.0
+    """w_S, weight of the focal loss on the denoiser's Ê_0."""
+    warp_min_recall: float = 0.01
+    """L_W counts only when the coarse recall of the Lepard matrix exceeds this."""
+    recall_threshold: float = 0.2
+    """Confidence threshold of the (mutual) predicted matches used for that recall."""
+    gt_match_radius: float = 0.024
+    """E⁰: mutual nearest neighbours closer than this (metres) after the GT warp (§9)."""
+    gt_flow_k: int = 3
+    """Dense source points blended (IDW) into the coarse GT flow."""
+    gt_flow_min_dist: float = 1e-10
+    """Distance floor of that IDW."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (diffpcr.md §10)."""
+
+    optimizer: str = "sgd"
+    """"sgd" (official) or "adam" (faster to converge for the small CPU preset)."""
+    lr: float = 0.015
+    """Learning rate."""
+    momentum: float = 0.93
+    """SGD momentum."""
+    adam_betas: list[float] = field(default_factory=lambda: [0.9, 0.999])
+    """Adam β₁, β₂."""
+    weight_decay: float = 1e-6
+    """Weight decay."""
+    lr_decay: float = 0.95
+    """ExponentialLR γ, applied once per epoch."""
+    batch_size: int = 2
+    """Pairs per step."""
+    epochs: int = 30
+    """Epochs (paper ≈ 30)."""
+    grad_clip_norm: float | None = None
+    """Clip the global gradient norm to this; None = no clipping (official)."""
+    skip_nonfinite_grad: bool = True
+    """Skip an optimiser step when any gradient is NaN or Inf (official)."""
+    augment_rotation_prob: float = 0.5
+    """Probability of a random rotation of the source or the target during training."""
+    augment_noise: float = 0.002
+    """Uniform point noise amplitude a, (u − 0.5)·a, in metres."""
+    seed: int = 0
+    """Seed of the training run."""
+
+
+_SECTIONS = {
+    "backbone": BackboneConfig,
+    "transformer": TransformerConfig,
+    "denoiser": DenoiserConfig,
+    "diffusion": DiffusionConfig,
+    "sampler": SamplerConfig,
+    "correspondence": CorrespondenceConfig,
+    "loss": LossConfig,
+    "train": TrainConfig,
+}
+
+
+@dataclass
+class DiffPCRConfig:
+    """The whole matcher: one section per component, plus the name of the preset it came from."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    """KPConv backbone and preprocessing."""
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    """Lepard-style initial matcher."""
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    """Denoising module g_θ."""
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    """Schedule and training-time noising."""
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    """DDIM sampler."""
+    correspondence: CorrespondenceConfig = field(default_factory=CorrespondenceConfig)
+    """Correspondence extraction."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Training losses."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Optimisation."""
+    preset: str = "paper"
+    """Name of the preset these values started from."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def validate(cfg: DiffPCRConfig) -> None:
+    """Raise ValueError when the sections disagree (feature width, heads, choices)."""
+    d = cfg.backbone.feature_dim
+    for name in ("transformer", "denoiser"):
+        sec = getattr(cfg, name)
+        if sec.feature_dim != d:
+            raise ValueError(f"{name}.feature_dim = {sec.feature_dim} differs from backbone.feature_dim = {d}")
+        if d % 6 != 0 or d % sec.n_heads != 0:
+            raise ValueError(f"feature_dim = {d} must be divisible by 6 and by {name}.n_heads = {sec.n_heads}")
+    bad = [t for t in cfg.transformer.layer_types if t not in ("self", "cross", "positioning")]
+    if bad:
+        raise ValueError(f"transformer.layer_types: unknown layer type(s) {bad}")
+    if cfg.sampler.init not in ("gaussian", "backbone"):
+        raise ValueError(f"sampler.init must be 'gaussian' or 'backbone', got {cfg.sampler.init!r}")
+    if not 0.0 <= cfg.sampler.eta <= 1.0:
+        raise ValueError(f"sampler.eta must lie in [0, 1], got {cfg.sampler.eta}")
+    if cfg.train.optimizer not in ("sgd", "adam"):
+        raise ValueError(f"train.optimizer must be 'sgd' or 'adam', got {cfg.train.optimizer!r}")
+
+
+def to_dict(cfg: DiffPCRConfig) -> dict:
+    """A plain, ``yaml.safe_dump``-able dict of ``cfg`` (lists, numbers, strings, None only)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(values: dict) -> DiffPCRConfig:
+    """Build a DiffPCRConfig from a (yaml-loaded) dict.
+
+    ``values["preset"]`` (default "paper") names the preset the other keys are merged into, section by section,
+    so ``{"preset": "small", "denoiser": {"n_layers": 2}}`` is the small preset with two denoiser layers.
+    Unknown sections or keys, and values of the wrong type, raise ``nonrigid.errors.InputError``.
+    """
+    from nonrigid.config import build_dataclass, deep_merge
+    from nonrigid.errors import InputError
+
+    if not isinstance(values, dict):
+        raise InputError("diffpcr config", f"expected a mapping, got {type(values).__name__}")
+    name = values.get("preset", "paper")
+    table = presets()
+    if name not in table:
+        raise InputError("diffpcr config", f"unknown preset {name!r}; known: {', '.join(sorted(table))}")
+    unknown = sorted(set(values) - set(_SECTIONS) - {"preset"})
+    if unknown:
+        raise InputError("diffpcr config", f"unknown section(s) {', '.join(unknown)}; known: "
+                                           f"{', '.join(sorted(_SECTIONS))}, preset")
+    merged = deep_merge(to_dict(table[name]), {k: v for k, v in values.items() if k != "preset"})
+    sections = {}
+    for key, cls in _SECTIONS.items():
+        if not isinstance(merged[key], dict):
+            raise InputError("diffpcr config", f"section {key!r} must be a mapping")
+        sections[key] = build_dataclass(cls, merged[key], where=key)
+    try:
+        return DiffPCRConfig(**sections, preset=name)
+    except ValueError as exc:
+        raise InputError("diffpcr config", str(exc)) from None
+
+
+def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
+    """A copy of ``cfg`` that behaves like the shipped Diff-Reg code (to load its weights and reproduce it):
+    shared W_P and 1/d logits, sigmoid Sinkhorn input in training, no timestep input, η = 1 with noise at the
+    last step, sigmoid output with threshold 0.55, one t per batch (diffpcr.md §12 #1, #2, #4, #5, #8, #9, #12)."""
+    out = from_dict(to_dict(cfg) | {"preset": cfg.preset})
+    out.transformer.compat_official = True
+    out.denoiser.compat_official = True
+    out.denoiser.use_timestep = False
+    out.sampler.compat_official = True
+    out.sampler.eta = 1.0
+    out.diffusion.t_per_sample = False
+    return out
+
+
+def presets() -> dict[str, DiffPCRConfig]:
+    """Fresh preset configs: "paper" (4DMatch values of the paper) and "small" (trainable on 2 CPU cores)."""
+    paper = DiffPCRConfig(preset="paper")
+
+    # Small: d = 96 (96/6 = 16, 96/4 = 24), a 0.02 m first grid (coarse nodes at 4·dl0 = 0.08 m), so about
+    # 8× fewer coarse nodes than the paper's 0.04 m level; the rotary voxel and the GT radius scale with the
+    # coarse grid (0.04 → 0.08 m, 0.024 → 0.048 m: 0.6 × the coarse spacing, as in the paper).
+    d = 96
+    small = DiffPCRConfig(
+        backbone=BackboneConfig(first_subsampling_dl=0.02, feature_dim=d, first_feats=32, max_points=8000),
+        transformer=TransformerConfig(feature_dim=d, n_heads=4, rotary_voxel=0.08),
+        denoiser=DenoiserConfig(feature_dim=d, n_heads=4, n_layers=4, rotary_voxel=0.08),
+        loss=LossConfig(gt_match_radius=0.048),
+        # Adam converges in far fewer steps than SGD(0.015, 0.93) on a CPU budget of a few hours.
+        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.97, epochs=20,
+                          grad_clip_norm=10.0),
+        preset="small",
+    )
+    return {"paper": paper, "small": small}
