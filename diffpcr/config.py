@@ -172,6 +172,9 @@ class LossConfig:
     """w_W, weight of the warping loss L_W (official 4DMatch 0.1; paper writes an unweighted sum)."""
     simple_weight: float = 1.0
     """w_S, weight of the focal loss on the denoiser's Ê_0."""
+    positioning_weight: float = 1.0
+    """Weight of the focal + warping losses on each positioning layer of the Lepard head (Lepard's loss; the
+    Diff-Reg code drops them but starts from a trained Lepard checkpoint; 0 = official)."""
     warp_min_recall: float = 0.01
     """L_W counts only when the coarse recall of the Lepard matrix exceeds this."""
     recall_threshold: float = 0.2
@@ -315,7 +318,8 @@ def from_dict(values: dict) -> DiffPCRConfig:
 def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
     """A copy of ``cfg`` that behaves like the shipped Diff-Reg code (to load its weights and reproduce it):
     shared W_P and 1/d logits, sigmoid Sinkhorn input in training, no timestep input, η = 1 with noise at the
-    last step, sigmoid output with threshold 0.55, one t per batch (diffpcr.md §12 #1, #2, #4, #5, #8, #9, #12)."""
+    last step, sigmoid output with threshold 0.55, one t per batch, unsupervised positioning layers
+    (diffpcr.md §12 #1, #2, #4, #5, #8, #9, #12)."""
     out = from_dict(to_dict(cfg) | {"preset": cfg.preset})
     out.transformer.compat_official = True
     out.denoiser.compat_official = True
@@ -323,6 +327,8 @@ def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
     out.sampler.compat_official = True
     out.sampler.eta = 1.0
     out.diffusion.t_per_sample = False
+    out.loss.positioning_weight = 0.0
+    out.correspondence.threshold = 0.55  # applied to sigmoid(E_final) in compat mode
     return out
 
 
