@@ -14,11 +14,11 @@ and target share a layer's weights.
 
 from __future__ import annotations
 
-import math
 from typing import Optional, Sequence
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .rotary import RotaryEncoding, rotate
 
@@ -79,22 +79,23 @@ class AttentionLayer(nn.Module):
         if x_pe is not None:
             q = rotate(q, x_pe)  # rotation of the full d-vector before the head split (§5)
             k = rotate(k, source_pe)
-        q = q.view(b, n, h, dh)
-        k = k.view(b, m_len, h, dh)
-        v = v.view(b, m_len, h, dh)
-        scores = torch.einsum("bnhc,bmhc->bhnm", q, k) / math.sqrt(dh)  # (B, H, N, M)
+        q = q.view(b, n, h, dh).transpose(1, 2)  # (B, H, N, dh)
+        k = k.view(b, m_len, h, dh).transpose(1, 2)  # (B, H, M, dh)
+        v = v.view(b, m_len, h, dh).transpose(1, 2)
+        bias = None
         if source_mask is not None:
             if source_mask.shape != (b, m_len):
                 raise ValueError(f"AttentionLayer expects source_mask {(b, m_len)}, got {tuple(source_mask.shape)}")
-            key_ok = source_mask[:, None, None, :]  # (B, 1, 1, M)
-            any_ok = source_mask.any(1)[:, None, None, None]  # (B, 1, 1, 1)
-            scores = scores.masked_fill(~key_ok, float("-inf"))
-            # A row with no valid key would be softmax(−inf, …) = NaN: give it finite scores, then zero weights.
-            scores = torch.where(any_ok, scores, torch.zeros_like(scores))
-            attn = torch.softmax(scores, dim=-1) * any_ok.to(scores.dtype)
-        else:
-            attn = torch.softmax(scores, dim=-1)
-        out = torch.einsum("bhnm,bmhc->bnhc", attn, v).reshape(b, n, self.d)
+            any_ok = source_mask.any(1)  # (B,)
+            # An element with no valid key attends uniformly (finite, no NaN) and its message is zeroed below.
+            keep = source_mask | ~any_ok[:, None]
+            bias = torch.zeros(b, 1, 1, m_len, dtype=q.dtype, device=q.device)
+            bias = bias.masked_fill(~keep[:, None, None, :], float("-inf"))  # padded keys → −inf
+        # softmax(q·k/√(d/H) + bias)·v per head (the fused kernel's default scale is 1/√dh)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # (B, H, N, dh)
+        if source_mask is not None:
+            out = out * any_ok[:, None, None, None].to(out.dtype)
+        out = out.transpose(1, 2).reshape(b, n, self.d)
         message = self.norm1(self.merge(out))
         message = self.norm2(self.mlp(torch.cat([x, message], dim=-1)))
         return x + message
