@@ -152,3 +152,43 @@ def test_bad_shapes_raise():
         g(torch.zeros(2, 20, 23, dtype=torch.float64), torch.tensor([1, 2]), coarse)
     with pytest.raises(ValueError, match="t"):
         g(torch.zeros(2, 20, 24, dtype=torch.float64), torch.tensor([1]), coarse)
+
+
+def test_training_step_end_to_end_has_finite_gradients():
+    from diffpcr.config import LossConfig, TransformerConfig
+    from diffpcr.diffusion import CosineSchedule, q_sample, sample_timesteps
+    from diffpcr.gt import coarse_gt_matrix, gt_warp
+    from diffpcr.lepard import LepardHead
+    from diffpcr.losses import focal_loss, lepard_loss, total_loss
+
+    coarse = make_coarse(dtype=torch.float32)
+    b = 2
+    eye = torch.eye(3).expand(b, 3, 3)
+    zero = torch.zeros(b, 3)
+    dense = [coarse.src_points[i, : int(coarse.src_mask[i].sum())] for i in range(b)]
+    flows = [torch.zeros_like(x) for x in dense]
+    # targets of make_coarse are rotated copies: use each element's exact node pairing as the GT warp instead
+    e0 = gt_like(coarse).float()
+    warped = coarse.src_points.clone()
+    for i in range(b):
+        k = int(min(coarse.src_mask[i].sum(), coarse.tgt_mask[i].sum()))
+        warped[i, :k] = coarse.tgt_points[i, :k]
+    assert coarse_gt_matrix(coarse.src_points, coarse.tgt_points, coarse.src_mask, coarse.tgt_mask, dense, flows,
+                            eye, zero).shape == e0.shape
+    head = LepardHead(TransformerConfig(feature_dim=D, n_heads=4))
+    g = Denoiser(DenoiserConfig(feature_dim=D, n_heads=4, n_layers=2))
+    sched = CosineSchedule()
+    t = sample_timesteps(b, sched, generator=torch.Generator().manual_seed(0))
+    e_t = q_sample(e0, t, torch.randn_like(e0), sched)
+    initial = head(coarse)
+    out = g(e_t, t, coarse)
+    cfg = LossConfig(warp_min_recall=-1.0)  # force the warping term on
+    lm, lw, _ = lepard_loss(initial, e0, coarse.src_points, warped, coarse.src_mask, coarse.tgt_mask, cfg)
+    simple = focal_loss(out.e0_hat, e0, coarse.src_mask, coarse.tgt_mask)
+    loss = total_loss(lm, lw, simple, cfg)
+    loss.backward()
+    assert torch.isfinite(loss) and float(lw.detach()) > 0
+    params = list(head.parameters()) + list(g.parameters())
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in params)
+    assert head.positioning[0].src_proj.weight.grad.abs().sum() > 0  # supervised through positioning_weight
+    assert g.matching.src_proj.weight.grad.abs().sum() > 0
