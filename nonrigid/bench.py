@@ -61,20 +61,34 @@ def _bench_ndp(config: dict, repeats: int, testdata: Path, quiet: bool) -> dict:
 BENCHMARKS = {"ndp": _bench_ndp}
 
 
+def _all_benchmarks() -> dict:
+    """Built-ins plus ``nonrigid.benchmarks`` entry points: ``fn(config, repeats, testdata, quiet) -> dict``."""
+    from importlib import metadata
+
+    found = dict(BENCHMARKS)
+    for ep in metadata.entry_points(group="nonrigid.benchmarks"):
+        try:
+            found[ep.name] = ep.load()
+        except ImportError:
+            continue
+    return found
+
+
 def run_bench(config: dict, out: Path, repeats: int = 3, testdata: str | None = None, only=(),
               quiet: bool = False) -> dict:
     testdata_path = Path(testdata) if testdata else default_testdata()
-    names = list(only) or list(BENCHMARKS)
-    unknown = [n for n in names if n not in BENCHMARKS]
+    benchmarks = _all_benchmarks()
+    names = list(only) or list(benchmarks)
+    unknown = [n for n in names if n not in benchmarks]
     if unknown:
         from .errors import InputError
 
-        raise InputError("--only", f"unknown benchmark(s) {', '.join(unknown)}; available: {', '.join(BENCHMARKS)}")
+        raise InputError("--only", f"unknown benchmark(s) {', '.join(unknown)}; available: {', '.join(benchmarks)}")
     out.mkdir(parents=True, exist_ok=True)
     path = out / "bench.json"
     results = json.loads(path.read_text()) if path.is_file() else {}
     for name in names:
-        results[name] = BENCHMARKS[name](config, repeats, testdata_path, quiet)
+        results[name] = benchmarks[name](config, repeats, testdata_path, quiet)
     results["machine"] = {"device": config["device"], "torch_threads": torch.get_num_threads(),
                           "cpu": platform.processor() or platform.machine(), "versions": environment_versions()}
     write_json(path, results)
