@@ -1,0 +1,81 @@
+"""The ``ndp`` back-end plugin: fits a Neural Deformation Pyramid to a pair (and its correspondences).
+
+Registered in ``pyproject.toml`` as ``[project.entry-points."nonrigid.backends"] ndp =
+"ndp.backend:NDPBackend"`` and built by ``nonrigid.registry`` as
+``NDPBackend(options, device=..., seed=...)``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Optional
+
+import torch
+
+from nonrigid.types import Correspondences, PointCloudPair
+
+from .config import NDPConfig
+from .optimizer import NDPOptimizer
+from .pyramid import NeuralDeformationPyramid
+
+__all__ = ["NDPBackend"]
+
+
+class NDPBackend:
+    """Back-end ``ndp``: ``fit(pair, correspondences | None) -> NeuralDeformationPyramid``.
+
+    Options are :class:`NDPConfig` fields plus an optional ``"preset"``. Without a preset the
+    back-end picks ``reference`` (chamfer NDP) when it gets no correspondences and ``lndp``
+    (landmark loss) when it gets a ``Correspondences`` object, even an empty one (then the
+    optimiser falls back to chamfer with a warning and records it). ``loss: auto`` resolves to
+    chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
+    ``seed`` is used unless the options set ``seed``.
+    """
+
+    def __init__(self, options: Optional[dict] = None, *, device: torch.device | str = "cpu", seed: int = 0) -> None:
+        self.options = dict(options or {})
+        self.device = torch.device(device)
+        self.seed = int(seed)
+        # validate now, so that a bad option fails before any matcher runs
+        if "preset" in self.options:
+            self._config(has_correspondences=False)
+        else:
+            for name in ("reference", "lndp"):
+                NDPConfig.from_options(self._with_seed({**self.options, "preset": name}))
+
+    def _with_seed(self, options: dict) -> dict:
+        options.setdefault("seed", self.seed)
+        return options
+
+    def _config(self, has_correspondences: bool) -> NDPConfig:
+        options = dict(self.options)
+        options.setdefault("preset", "lndp" if has_correspondences else "reference")
+        return NDPConfig.from_options(self._with_seed(options))
+
+    def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
+        """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
+        t0 = time.perf_counter()
+        cfg = self._config(correspondences is not None)
+        src = pair.src.to(self.device)
+        if not src.is_floating_point():
+            src = src.float()
+        tgt = pair.tgt.to(device=self.device, dtype=src.dtype)
+        src_l = tgt_l = weights = None
+        if correspondences is not None:
+            src_l = correspondences.src_points.to(device=self.device, dtype=src.dtype)
+            tgt_l = correspondences.tgt_points.to(device=self.device, dtype=src.dtype)
+            weights = correspondences.confidence.to(device=self.device, dtype=src.dtype)
+        result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        deformation = result.deformation
+        diagnostics = dict(result.diagnostics)
+        diagnostics.update(
+            backend="ndp",
+            preset=self.options.get("preset", "lndp" if correspondences is not None else "reference"),
+            config=cfg.to_dict(),
+            converged=result.converged,
+            seconds=time.perf_counter() - t0,
+        )
+        deformation.diagnostics = diagnostics
+        return deformation

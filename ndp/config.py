@@ -1,0 +1,154 @@
+"""Typed configuration of the Neural Deformation Pyramid and its presets.
+
+Every constant of the model, the losses and the per-level optimiser is a field of
+:class:`NDPConfig`; presets are plain override dicts in :data:`PRESETS` (mirrored by
+``configs/ndp/*.yaml``). Values of the reference code (rabbityl/DeformationPyramid,
+``config/NDP.yaml`` and ``config/LNDP.yaml``) are the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Optional
+
+from nonrigid.config import build_dataclass
+from nonrigid.errors import InputError
+
+__all__ = ["NDPConfig", "PRESETS", "preset", "LOSS_MODES", "LANDMARK_LOSSES", "MOTION_TYPES"]
+
+LOSS_MODES = ("auto", "chamfer", "landmark", "mixed")
+LANDMARK_LOSSES = ("l2", "geman_mcclure", "truncated")
+MOTION_TYPES = ("se3", "sim3", "flow")
+
+
+@dataclass(frozen=True)
+class NDPConfig:
+    """Model, loss and optimiser settings of one NDP solve (defaults: the reference NDP)."""
+
+    # --- model -------------------------------------------------------------------------------
+    levels: int = 9
+    """Number of pyramid levels m (reference NDP 9, LNDP 10)."""
+    k0: int = -8
+    """Frequency offset: level i (0-based) encodes with the single frequency 2^(i + 1 + k0)."""
+    depth: int = 3
+    """Linear+ReLU layers per level MLP: the input layer (6 -> width) and depth - 1 hidden layers."""
+    width: int = 128
+    """Hidden width of every level MLP."""
+    output_scale: float = 0.001
+    """Factor on every head output, so that optimisation starts near the identity motion."""
+    motion: str = "se3"
+    """Per-level motion: "se3" (x' = R x + t), "sim3" (x' = s R x + t, s = 1 + scale·head) or "flow" (x' = x + t)."""
+    rotation_eps: float = 1e-4
+    """Below this rotation angle (rad) Rodrigues uses its Taylor series (no division by zero at theta = 0)."""
+    warp_chunk: int = 65536
+    """Points per chunk when warping arbitrary clouds, bounding memory (activations are chunk x width)."""
+
+    # --- optimiser ---------------------------------------------------------------------------
+    lr: float = 0.01
+    """Adam learning rate (default betas, no weight decay, no schedule); a fresh Adam per level."""
+    max_iters: int = 500
+    """Upper bound on loss evaluations per level."""
+    stop_loss: float = 1e-4
+    """A level stops as soon as its loss falls below this value."""
+    rel_tol: float = 0.001
+    """An iteration counts as stalled when |L_prev - L| < rel_tol * L_prev."""
+    patience: int = 15
+    """A level stops when its stalled count reaches this; the count is cumulative (never reset) within a level."""
+    initial_prev_loss: float = 1e6
+    """L_prev before the first iteration of a level (the reference's 1e+6)."""
+    samples: int = 2000
+    """Random points drawn once from each cloud for the chamfer loss (all points when the cloud is smaller)."""
+    seed: int = 0
+    """Seed of the sample draw and of the parameter initialisation."""
+
+    # --- losses ------------------------------------------------------------------------------
+    loss: str = "chamfer"
+    """Loss mode: "chamfer", "landmark", "mixed" (landmark + w_cd * chamfer) or "auto" (landmark/mixed with landmarks, else chamfer)."""
+    w_cd: float = 0.0
+    """Weight of the chamfer term in "mixed" mode; "auto" picks mixed when it is > 0."""
+    trunc_cd: Optional[float] = None
+    """Chamfer truncation, compared with the SQUARED NN distance (m^2): pairs with d^2 >= trunc_cd count as 0. None: no truncation."""
+    sqrt_eps: float = 1e-12
+    """Chamfer uses sqrt(d^2 + sqrt_eps): the reference's sqrt(0) has an infinite gradient (m^2)."""
+    landmark_loss: str = "l2"
+    """Per-landmark penalty rho(r) of the residual r = |T(p) - q|: "l2" (r^2, the reference), "geman_mcclure" (s^2 r^2 / (s^2 + r^2)) or "truncated" (min(r^2, s^2))."""
+    landmark_scale: float = 0.05
+    """Scale s of the robust landmark penalties (m): residuals well above it have bounded or no influence."""
+    landmark_scale_adaptive: float = 0.0
+    """If > 0, the robust scale of each level is max(landmark_scale, this * median residual at the level's start)."""
+    use_confidence: bool = False
+    """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
+    min_landmarks: int = 3
+    """With fewer (positive-weight) landmarks the landmark/mixed loss falls back to chamfer, with a warning."""
+
+    def __post_init__(self) -> None:
+        def bad(name: str, message: str) -> None:
+            raise InputError("ndp", f"{name}: {message}")
+
+        if self.loss not in LOSS_MODES:
+            bad("loss", f"expected one of {', '.join(LOSS_MODES)}, got {self.loss!r}")
+        if self.landmark_loss not in LANDMARK_LOSSES:
+            bad("landmark_loss", f"expected one of {', '.join(LANDMARK_LOSSES)}, got {self.landmark_loss!r}")
+        if self.motion not in MOTION_TYPES:
+            bad("motion", f"expected one of {', '.join(MOTION_TYPES)}, got {self.motion!r}")
+        for name in ("levels", "depth", "width", "max_iters", "patience", "samples", "warp_chunk"):
+            if getattr(self, name) < 1:
+                bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.min_landmarks < 0:
+            bad("min_landmarks", f"must be >= 0, got {self.min_landmarks}")
+        for name in ("lr", "output_scale", "landmark_scale", "sqrt_eps", "rotation_eps"):
+            if not getattr(self, name) > 0:
+                bad(name, f"must be > 0, got {getattr(self, name)}")
+        for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive"):
+            if getattr(self, name) < 0:
+                bad(name, f"must be >= 0, got {getattr(self, name)}")
+        if self.trunc_cd is not None and not self.trunc_cd > 0:
+            bad("trunc_cd", f"must be > 0 or null, got {self.trunc_cd}")
+
+    def to_dict(self) -> dict:
+        """Plain values (yaml.safe_dump / torch.save(weights_only) friendly)."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> "NDPConfig":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_options(cls, options: Optional[dict] = None) -> "NDPConfig":
+        """Build from an options dict: an optional ``"preset"`` key, then field overrides.
+
+        Raises:
+            InputError: unknown preset, unknown key, wrong type or invalid value.
+        """
+        options = dict(options or {})
+        name = options.pop("preset", None)
+        base = dict(PRESETS[_check_preset(name)]) if name is not None else {}
+        base.update(options)
+        return build_dataclass(cls, base, where="ndp")
+
+
+def _check_preset(name: object) -> str:
+    if not isinstance(name, str) or name not in PRESETS:
+        raise InputError("ndp", f"preset: unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return name
+
+
+PRESETS: dict[str, dict] = {
+    # NDP of the paper (config/NDP.yaml): chamfer only, 9 levels.
+    "reference": {"loss": "chamfer", "levels": 9},
+    # LNDP (config/LNDP.yaml): landmark loss only, 10 levels; trunc_cd kept for w_cd > 0.
+    "lndp": {"loss": "landmark", "levels": 10, "w_cd": 0.0, "trunc_cd": 0.25},
+    # Landmarks plus a truncated chamfer term: fills regions without landmarks (partial overlap)
+    # and tolerates a learned matcher's outliers through the Geman-McClure penalty.
+    "mixed": {
+        "loss": "mixed", "levels": 10, "w_cd": 0.01, "trunc_cd": 0.25,
+        "landmark_loss": "geman_mcclure", "landmark_scale": 0.05, "landmark_scale_adaptive": 3.0,
+        "use_confidence": True,
+    },
+}
+"""Named override sets on top of the :class:`NDPConfig` defaults."""
+
+
+def preset(name: str, **overrides) -> NDPConfig:
+    """The config of preset ``name`` ("reference", "lndp", "mixed") with optional field overrides."""
+    return NDPConfig.from_options({"preset": name, **overrides})

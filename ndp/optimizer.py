@@ -1,0 +1,293 @@
+"""Per-pair NDP optimisation: level by level, coarse to fine (reference ``optimize_deformation_pyramid``).
+
+One solve: draw ``samples`` random source and target points once (centred by their cloud's
+mean); for each level i only level i is trainable, with a fresh Adam; after the level the
+samples and landmarks are replaced by their warped, detached positions, so each level works in
+the previous levels' output space and earlier levels are never re-evaluated.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Optional, Sequence
+
+import torch
+
+from .config import NDPConfig
+from .losses import ChamferTarget, landmark_loss, landmark_penalty
+from .pyramid import NeuralDeformationPyramid
+
+__all__ = ["EarlyStopper", "DeformationResult", "NDPOptimizer", "resolve_loss_mode", "Callback"]
+
+Callback = Callable[[int, int, float], object]
+"""Called as callback(level, iteration, loss) after every loss evaluation."""
+
+STOP_LOSS = "stop_loss"
+STOP_PATIENCE = "patience"
+STOP_NON_FINITE = "non_finite"
+STOP_MAX_ITERS = "max_iters"
+
+
+class EarlyStopper:
+    """The reference's per-level stopping rule, as a small pure state machine.
+
+    For each loss L (evaluated before the step): stop if L < ``stop_loss``; if
+    |L_prev − L| < ``rel_tol``·L_prev the stall count grows by one and is NEVER reset; stop when
+    it reaches ``patience``; otherwise L_prev = L and the caller steps. L_prev starts at
+    ``initial`` (1e6). A non-finite L stops at once (the reference would step on it).
+    """
+
+    def __init__(self, stop_loss: float = 1e-4, rel_tol: float = 1e-3, patience: int = 15,
+                 initial: float = 1e6) -> None:
+        self.stop_loss = float(stop_loss)
+        self.rel_tol = float(rel_tol)
+        self.patience = int(patience)
+        self.prev = float(initial)
+        self.count = 0
+
+    @classmethod
+    def from_config(cls, cfg: NDPConfig) -> "EarlyStopper":
+        return cls(cfg.stop_loss, cfg.rel_tol, cfg.patience, cfg.initial_prev_loss)
+
+    def update(self, loss: float) -> Optional[str]:
+        """The reason to stop before stepping on ``loss`` ("stop_loss", "patience", "non_finite"), or None."""
+        if not math.isfinite(loss):
+            return STOP_NON_FINITE
+        if loss < self.stop_loss:
+            return STOP_LOSS
+        if abs(self.prev - loss) < self.rel_tol * self.prev:
+            self.count += 1
+        if self.count >= self.patience:
+            return STOP_PATIENCE
+        self.prev = loss
+        return None
+
+
+@dataclass
+class DeformationResult:
+    """Outcome of :meth:`NDPOptimizer.fit`.
+
+    Fields:
+        deformation: the fitted pyramid (warps any (P, 3) source-frame points).
+        loss_history: one list per level of the loss at every evaluation (before its step).
+        iterations: loss evaluations per level (the last one is not followed by a step when the
+            level stopped early).
+        converged: True when every level stopped on ``stop_loss`` or ``patience``.
+        stop_reasons: per level "stop_loss", "patience", "max_iters" or "non_finite".
+        diagnostics: plain facts: loss mode, landmarks used, fallback, seconds, final losses.
+    """
+
+    deformation: NeuralDeformationPyramid
+    loss_history: list[list[float]]
+    iterations: list[int]
+    converged: bool
+    stop_reasons: list[str] = field(default_factory=list)
+    diagnostics: dict = field(default_factory=dict)
+
+
+def resolve_loss_mode(mode: str, num_landmarks: int, w_cd: float) -> str:
+    """"auto" -> "chamfer" without landmarks, else "mixed" when w_cd > 0, else "landmark"."""
+    if mode != "auto":
+        return mode
+    if num_landmarks == 0:
+        return "chamfer"
+    return "mixed" if w_cd > 0 else "landmark"
+
+
+def _check_cloud(label: str, pts: torch.Tensor) -> None:
+    if not isinstance(pts, torch.Tensor) or pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+        shape = tuple(pts.shape) if isinstance(pts, torch.Tensor) else type(pts).__name__
+        raise ValueError(f"{label} must be (N, 3) with N >= 1, got {shape}")
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError(f"{label} contains non-finite coordinates")
+
+
+class NDPOptimizer:
+    """Fits a :class:`NeuralDeformationPyramid` to one pair (see the module docstring)."""
+
+    def __init__(self, cfg: Optional[NDPConfig] = None) -> None:
+        self.cfg = cfg if cfg is not None else NDPConfig()
+
+    def fit(self, src: torch.Tensor, tgt: torch.Tensor, src_landmarks: Optional[torch.Tensor] = None,
+            tgt_landmarks: Optional[torch.Tensor] = None, weights: Optional[torch.Tensor] = None,
+            callbacks: Sequence[Callback] = ()) -> DeformationResult:
+        """Optimise the pyramid level by level.
+
+        Args:
+            src: (N, 3) float source points; tgt: (M, 3) float target points (same device).
+            src_landmarks, tgt_landmarks: (K, 3) matched positions in the source / target frame,
+                or None (K = 0). Centred by their own cloud's mean.
+            weights: (K,) non-negative per-landmark weights (used when ``cfg.use_confidence``), or None.
+            callbacks: callables (level, iteration, loss), called after every loss evaluation.
+
+        Returns:
+            DeformationResult; the pyramid lives on src's device and dtype.
+
+        Raises:
+            ValueError: on malformed shapes or non-finite input coordinates.
+        """
+        cfg = self.cfg
+        t_start = time.perf_counter()
+        _check_cloud("src", src)
+        _check_cloud("tgt", tgt)
+        if not src.is_floating_point():
+            src = src.to(torch.get_default_dtype())
+        device, dtype = src.device, src.dtype
+        tgt = tgt.to(device=device, dtype=dtype)
+
+        src_l, tgt_l, w = self._landmarks(src_landmarks, tgt_landmarks, weights, device, dtype)
+        num_landmarks = 0 if src_l is None else int(src_l.shape[0])
+        diagnostics: dict = {"fallback": None}
+
+        mode = resolve_loss_mode(cfg.loss, num_landmarks, cfg.w_cd)
+        if mode in ("landmark", "mixed"):
+            usable = num_landmarks if w is None else int((w > 0).sum())
+            if usable < cfg.min_landmarks:
+                warnings.warn(f"NDP: {usable} usable landmark(s) < min_landmarks={cfg.min_landmarks}; "
+                              f"falling back from the {mode} loss to chamfer", RuntimeWarning, stacklevel=2)
+                diagnostics["fallback"] = "chamfer"
+                mode = "chamfer"
+        use_landmarks = mode in ("landmark", "mixed")
+        use_chamfer = mode in ("chamfer", "mixed")
+        if not use_landmarks:
+            src_l = tgt_l = w = None
+        diagnostics.update(loss_mode=mode, num_landmarks=num_landmarks if use_landmarks else 0,
+                           landmarks_given=num_landmarks)
+
+        # sampling and initialisation from one seeded CPU generator: identical on every device
+        gen = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
+        src_mean, tgt_mean = src.mean(0), tgt.mean(0)
+        s_idx = torch.randperm(src.shape[0], generator=gen)[: cfg.samples].to(device)
+        t_idx = torch.randperm(tgt.shape[0], generator=gen)[: cfg.samples].to(device)
+        pyramid = NeuralDeformationPyramid(cfg)
+        pyramid.reset_parameters(gen)
+        pyramid = pyramid.to(device=device, dtype=dtype)
+        pyramid.src_mean.copy_(src_mean)
+        pyramid.tgt_mean.copy_(tgt_mean)
+
+        src_s = (src[s_idx] - src_mean) if use_chamfer else None  # (S, 3) centred sample
+        target = ChamferTarget(tgt[t_idx] - tgt_mean) if use_chamfer else None
+        if use_landmarks:
+            src_l = src_l - src_mean
+            tgt_l = tgt_l - tgt_mean
+        trunc_sq = cfg.trunc_cd if mode == "mixed" else None
+        w_cd = cfg.w_cd if mode == "mixed" else 1.0
+
+        loss_history: list[list[float]] = []
+        stop_reasons: list[str] = []
+        robust_scales: list[float] = []
+        non_finite_levels: list[int] = []
+        for level_idx, level in enumerate(pyramid.levels):
+            pyramid.set_trainable(level_idx)
+            params = [p for p in level.parameters()]
+            optim = torch.optim.Adam(params, lr=cfg.lr)
+            stopper = EarlyStopper.from_config(cfg)
+
+            # inputs of this level are fixed: concatenate and encode once
+            parts = [t for t in (src_l, src_s) if t is not None]
+            x_in = torch.cat(parts) if len(parts) > 1 else parts[0]  # (K + S, 3)
+            code = level.encode(x_in)
+            k = 0 if src_l is None else src_l.shape[0]
+            scale = self._robust_scale(src_l, tgt_l) if use_landmarks else cfg.landmark_scale
+            robust_scales.append(scale)
+
+            history: list[float] = []
+            snapshot = [p.detach().clone() for p in params]
+            reason = STOP_MAX_ITERS
+            stepped_after_eval = False
+            for it in range(cfg.max_iters):
+                moved = level.move(x_in, code)
+                loss = None
+                if use_landmarks:
+                    loss = landmark_loss(moved[:k], tgt_l, w, cfg.landmark_loss, scale)
+                if use_chamfer:
+                    cd = target(moved[k:], trunc_sq, cfg.sqrt_eps)
+                    loss = cd if loss is None else loss + w_cd * cd
+                value = float(loss.item())
+                history.append(value)
+                for cb in callbacks:
+                    cb(level_idx, it, value)
+                stop = stopper.update(value)
+                if stop is not None:
+                    reason = stop
+                    stepped_after_eval = False
+                    break
+                for p, s in zip(params, snapshot):
+                    s.copy_(p.detach())
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                optim.step()
+                stepped_after_eval = True
+
+            if reason == STOP_NON_FINITE:
+                # back to the parameters of the last finite evaluation; nothing NaN travels on
+                with torch.no_grad():
+                    for p, s in zip(params, snapshot):
+                        p.copy_(s)
+                non_finite_levels.append(level_idx)
+                stepped_after_eval = True
+            with torch.no_grad():
+                if stepped_after_eval:  # the last evaluation predates the final step: re-evaluate
+                    moved = level.move(x_in, code)
+                moved = moved.detach()
+            if src_l is not None:
+                src_l = moved[:k]
+            if src_s is not None:
+                src_s = moved[k:]
+            loss_history.append(history)
+            stop_reasons.append(reason)
+            del optim
+
+        pyramid.set_trainable(None)
+        pyramid.eval()
+        iterations = [len(h) for h in loss_history]
+        converged = all(r in (STOP_LOSS, STOP_PATIENCE) for r in stop_reasons)
+        diagnostics.update(
+            levels=pyramid.num_levels,
+            iterations=iterations,
+            final_loss=[h[-1] if h else None for h in loss_history],
+            stop_reasons=stop_reasons,
+            non_finite_levels=non_finite_levels,
+            samples=[int(s_idx.numel()), int(t_idx.numel())],
+            seconds=time.perf_counter() - t_start,
+        )
+        if use_landmarks and cfg.landmark_loss != "l2":
+            diagnostics["robust_scale"] = robust_scales
+        pyramid.diagnostics = dict(diagnostics)
+        return DeformationResult(pyramid, loss_history, iterations, converged, stop_reasons, diagnostics)
+
+    def _robust_scale(self, src_l: torch.Tensor, tgt_l: torch.Tensor) -> float:
+        cfg = self.cfg
+        if cfg.landmark_loss == "l2" or cfg.landmark_scale_adaptive <= 0:
+            return cfg.landmark_scale
+        median = float((src_l - tgt_l).square().sum(1).sqrt().median())
+        return max(cfg.landmark_scale, cfg.landmark_scale_adaptive * median)
+
+    def _landmarks(self, src_l, tgt_l, weights, device, dtype):
+        if (src_l is None) != (tgt_l is None):
+            raise ValueError("src_landmarks and tgt_landmarks must both be given or both be None")
+        if src_l is None:
+            return None, None, None
+        for label, pts in (("src_landmarks", src_l), ("tgt_landmarks", tgt_l)):
+            if pts.ndim != 2 or pts.shape[1] != 3:
+                raise ValueError(f"{label} must be (K, 3), got {tuple(pts.shape)}")
+        if src_l.shape != tgt_l.shape:
+            raise ValueError(f"src_landmarks {tuple(src_l.shape)} and tgt_landmarks "
+                             f"{tuple(tgt_l.shape)} must have the same shape")
+        src_l = src_l.to(device=device, dtype=dtype)
+        tgt_l = tgt_l.to(device=device, dtype=dtype)
+        keep = torch.isfinite(src_l).all(1) & torch.isfinite(tgt_l).all(1)
+        w = None
+        if weights is not None and self.cfg.use_confidence:
+            if weights.shape != (src_l.shape[0],):
+                raise ValueError(f"weights must be ({src_l.shape[0]},), got {tuple(weights.shape)}")
+            w = weights.to(device=device, dtype=dtype)
+            keep &= torch.isfinite(w)
+            w = w.clamp_min(0)
+        if not bool(keep.all()):
+            src_l, tgt_l = src_l[keep], tgt_l[keep]
+            w = None if w is None else w[keep]
+        return src_l, tgt_l, w

@@ -1,0 +1,172 @@
+"""The ``ndp`` back-end plugin, the presets and their YAML mirrors, and the cactus end-to-end checks."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from ndp.backend import NDPBackend
+from ndp.config import PRESETS, NDPConfig, preset
+from ndp.optimizer import NDPOptimizer
+from ndp.pyramid import NeuralDeformationPyramid
+from nonrigid.errors import InputError
+from nonrigid.registry import BACKEND_GROUP, build_backend, load_plugin
+from nonrigid.types import Correspondences, PointCloudPair, load_deformation
+
+REPO = Path(__file__).resolve().parents[2]
+TESTDATA = REPO / ".." / "shared" / "testdata"
+
+
+def small_pair(n: int = 200, seed: int = 0) -> tuple[PointCloudPair, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    src = torch.rand(n, 3, generator=gen) * torch.tensor([0.5, 0.3, 0.2])
+    gt = src + torch.stack([0.05 * torch.sin(3 * src[:, 1]), 0.02 + 0 * src[:, 0], 0.03 * src[:, 0]], 1)
+    return PointCloudPair(src=src, tgt=gt[torch.randperm(n, generator=gen)]), gt
+
+
+def oracle_correspondences(src: torch.Tensor, gt: torch.Tensor, idx: torch.Tensor) -> Correspondences:
+    return Correspondences(idx, idx.clone(), src[idx], gt[idx], torch.ones(len(idx)))
+
+
+def test_entry_point_builds_the_backend():
+    assert load_plugin(BACKEND_GROUP, "ndp") is NDPBackend
+    backend = build_backend("ndp", {"max_iters": 2}, device="cpu", seed=3)
+    assert isinstance(backend, NDPBackend) and backend.seed == 3
+
+
+@pytest.mark.parametrize("options", [{"nope": 1}, {"preset": "unknown"}, {"levels": "nine"},
+                                     {"loss": "l1"}, {"levels": 0}, {"landmark_loss": "huber"}])
+def test_bad_options_fail_at_construction(options):
+    with pytest.raises(InputError):
+        NDPBackend(options, device="cpu", seed=0)
+
+
+def test_presets_and_yaml_mirrors():
+    ref, lndp, mixed = preset("reference"), preset("lndp"), preset("mixed")
+    assert (ref.levels, ref.loss, ref.trunc_cd, ref.samples, ref.patience) == (9, "chamfer", None, 2000, 15)
+    assert (lndp.levels, lndp.loss, lndp.w_cd, lndp.trunc_cd, lndp.landmark_loss) == (10, "landmark", 0.0, 0.25, "l2")
+    assert mixed.loss == "mixed" and mixed.w_cd > 0 and mixed.trunc_cd == 0.25
+    for name in ("reference", "lndp"):
+        data = yaml.safe_load((REPO / "configs" / "ndp" / f"{name}.yaml").read_text())
+        assert set(data) == set(NDPConfig().to_dict()), f"{name}.yaml must list every field"
+        assert NDPConfig.from_options(data) == preset(name)
+    assert NDPConfig.from_options({"preset": "lndp", "levels": 4}).levels == 4
+    with pytest.raises(InputError, match="unknown"):
+        NDPConfig.from_options({"preset": "lndp", "level": 4})
+    assert yaml.safe_load(yaml.safe_dump(mixed.to_dict())) == mixed.to_dict()
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_two_iteration_smoke_for_every_preset(name):
+    pair, gt = small_pair()
+    corr = oracle_correspondences(pair.src, gt, torch.arange(0, 200, 4))
+    backend = NDPBackend({"preset": name, "max_iters": 2, "stop_loss": 0.0}, device="cpu", seed=0)
+    deformation = backend.fit(pair, corr)
+    assert isinstance(deformation, NeuralDeformationPyramid)
+    diag = deformation.diagnostics
+    assert diag["iterations"] == [2] * PRESETS[name].get("levels", 9)
+    assert diag["levels"] == len(diag["iterations"]) == len(diag["final_loss"])
+    assert diag["preset"] == name and diag["seconds"] > 0
+    with torch.no_grad():
+        assert torch.isfinite(deformation.warp(pair.src)).all()
+
+
+def test_default_preset_depends_on_correspondences():
+    pair, gt = small_pair()
+    backend = NDPBackend({"max_iters": 2}, device="cpu", seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        no_corr = backend.fit(pair, None)
+    assert no_corr.diagnostics["preset"] == "reference" and no_corr.num_levels == 9
+    assert no_corr.diagnostics["loss_mode"] == "chamfer" and no_corr.diagnostics["fallback"] is None
+    with_corr = backend.fit(pair, oracle_correspondences(pair.src, gt, torch.arange(50)))
+    assert with_corr.diagnostics["preset"] == "lndp" and with_corr.num_levels == 10
+    assert with_corr.diagnostics["loss_mode"] == "landmark" and with_corr.diagnostics["num_landmarks"] == 50
+
+
+def test_empty_correspondences_fall_back_to_chamfer_and_record_it():
+    pair, _ = small_pair()
+    backend = NDPBackend({"max_iters": 3}, device="cpu", seed=0)
+    with pytest.warns(RuntimeWarning, match="falling back"):
+        deformation = backend.fit(pair, Correspondences.empty(pair.src))
+    diag = deformation.diagnostics
+    assert diag["fallback"] == "chamfer" and diag["loss_mode"] == "chamfer" and diag["num_landmarks"] == 0
+    assert all(np.isfinite(v) for v in diag["final_loss"])
+    with torch.no_grad():
+        assert torch.isfinite(deformation.warp(pair.src)).all()
+
+
+def test_auto_loss_with_mixed_preset_and_confidence():
+    pair, gt = small_pair()
+    corr = oracle_correspondences(pair.src, gt, torch.arange(30))
+    backend = NDPBackend({"preset": "mixed", "loss": "auto", "max_iters": 2}, device="cpu", seed=0)
+    assert backend.fit(pair, corr).diagnostics["loss_mode"] == "mixed"
+    assert backend.fit(pair, None).diagnostics["loss_mode"] == "chamfer"
+
+
+def test_seed_option_wins_over_pipeline_seed_and_results_are_reproducible():
+    pair, _ = small_pair(100)
+    a = NDPBackend({"levels": 2, "max_iters": 5}, device="cpu", seed=1).fit(pair)
+    b = NDPBackend({"levels": 2, "max_iters": 5}, device="cpu", seed=1).fit(pair)
+    c = NDPBackend({"levels": 2, "max_iters": 5, "seed": 1}, device="cpu", seed=7).fit(pair)
+    assert a.diagnostics["config"]["seed"] == 1 and c.diagnostics["config"]["seed"] == 1
+    with torch.no_grad():
+        assert torch.equal(a.warp(pair.src), b.warp(pair.src))
+        assert torch.equal(a.warp(pair.src), c.warp(pair.src))
+
+
+def test_fitted_deformation_saves_and_loads_with_diagnostics(tmp_path):
+    pair, _ = small_pair(100)
+    deformation = NDPBackend({"levels": 3, "max_iters": 4}, device="cpu", seed=0).fit(pair)
+    deformation.save(tmp_path / "deformation.pt")
+    loaded = load_deformation(tmp_path / "deformation.pt")
+    with torch.no_grad():
+        assert torch.equal(loaded.warp(pair.src), deformation.warp(pair.src))
+    assert loaded.diagnostics["iterations"] == deformation.diagnostics["iterations"]
+    assert loaded.diagnostics["config"]["levels"] == 3
+
+
+# --- the cactus pair: real meshes with exact per-vertex ground truth -------------------------------
+
+def load_cactus():
+    trimesh = pytest.importorskip("trimesh")
+    folder = TESTDATA / "cactus"
+    if not (folder / "cactus5.ply").is_file() or not (folder / "cactus13.ply").is_file():
+        pytest.skip(f"test data not found under {folder}")
+    src = torch.tensor(trimesh.load(folder / "cactus5.ply", process=False).vertices, dtype=torch.float32)
+    tgt = torch.tensor(trimesh.load(folder / "cactus13.ply", process=False).vertices, dtype=torch.float32)
+    assert src.shape == tgt.shape == (5261, 3)
+    return src, tgt
+
+
+@pytest.mark.slow
+def test_cactus_chamfer_ndp():
+    src, tgt = load_cactus()
+    t0 = time.perf_counter()
+    result = NDPOptimizer(preset("reference", seed=0)).fit(src, tgt)
+    with torch.no_grad():
+        warped = result.deformation.warp(src)
+    before = float((src - tgt).norm(dim=1).mean())
+    after = float((warped - tgt).norm(dim=1).mean())
+    print(f"cactus chamfer NDP: EPE {1000 * before:.1f} -> {1000 * after:.1f} mm, "
+          f"{time.perf_counter() - t0:.1f} s, iterations {result.iterations}")
+    assert after < 0.025, after
+    assert after < before / 4, (before, after)
+
+
+@pytest.mark.slow
+def test_cactus_oracle_landmark_ndp():
+    src, tgt = load_cactus()
+    idx = torch.randperm(src.shape[0], generator=torch.Generator().manual_seed(0))[:500]
+    result = NDPOptimizer(preset("lndp", seed=0)).fit(src, tgt, src[idx], tgt[idx])
+    with torch.no_grad():
+        after = float((result.deformation.warp(src) - tgt).norm(dim=1).mean())
+    print(f"cactus oracle-landmark NDP: EPE {1000 * after:.2f} mm, iterations {result.iterations}")
+    assert result.diagnostics["loss_mode"] == "landmark"
+    assert after < 0.005, after
