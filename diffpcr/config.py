@@ -20,25 +20,66 @@ class BackboneConfig:
     """KPConv-FPN backbone and its preprocessing (grid subsampling, radius neighbours)."""
 
     first_subsampling_dl: float = 0.01
-    """Grid size of the first subsampling level, in metres (paper: 0.01)."""
+    """Grid size dl_0 of level 0, in metres (4DMatch 0.01); level l uses dl_l = dl_0 · 2^l (diffpcr.md §1)."""
+    subsample_input: bool = False
+    """False (4DMatch reference): level 0 is the raw input points. True: level 0 is the input grid-subsampled
+    at dl_0 (3DMatch-style voxelised input; fewer level-0 points, a cheaper first level)."""
     num_levels: int = 4
     """Number of encoder levels (each level doubles the grid size)."""
     coarse_level: int = 2
     """Index of the level whose nodes are the coarse superpoints P̂, Q̂."""
     conv_radius: float = 2.5
-    """KPConv neighbourhood radius, in units of the level's grid size."""
+    """KPConv neighbourhood radius r_l = conv_radius · dl_l; also the pool radius (upsample: 2 r_l)."""
     kp_extent: float = 2.0
-    """Kernel point influence extent, in units of the level's grid size."""
+    """Kernel point influence extent σ_l = kp_extent · dl_l (linear influence max(0, 1 − d/σ_l))."""
     num_kernel_points: int = 15
-    """Kernel points per KPConv."""
+    """Kernel points per KPConv ("center" disposition: one at the centre, the rest around it)."""
+    kernel_radius_ratio: float = 0.66
+    """Mean distance of the non-centre kernel points to the centre, as a fraction of r_l (reference 0.66, so
+    0.66 · 2.5 · dl_l = 1.65 dl_l)."""
+    kernel_seed: int = 0
+    """Seed of the deterministic repulsion optimisation that places the kernel points."""
     first_feats: int = 128
     """Width of the first convolution block (4DMatch: 128, then 256)."""
     feature_dim: int = 528
     """Coarse feature width d fed to the transformer (divisible by 6 and by the number of heads)."""
     neighbour_limits: list[int] | None = None
-    """Per-level cap on radius neighbours; None = calibrate from data."""
+    """Per-level cap K_l on radius neighbours (conv, pool and upsample of level l; nearest kept). None = no cap
+    (every neighbour within the radius). Calibrate once with ``diffpcr.preprocess.calibrate_neighbour_limits``
+    and store the result here (diffpcr.md §12 #15): it is never recomputed at test time."""
     max_points: int = 30000
-    """Cap on input points per cloud (random subset above it)."""
+    """Cap on input points per cloud: callers draw ``diffpcr.preprocess.cap_indices`` before ``build_batch`` and
+    subsample per-point data (s2t_flow) with the same indices (diffpcr.md §2)."""
+    grid_arithmetic: str = "float32"
+    """Arithmetic of voxel keys and radius tests. "float32" mirrors the reference C++ (float coordinates), so
+    points lying exactly on voxel faces, common in 4DMatch clouds back-projected from millimetre depth, fall into
+    the same voxels as in the reference; "float64" gives the exact lattice. Barycentres accumulate in float64."""
+    neighbour_normalisation: str = "positive_count"
+    """Division of each KPConv output: "positive_count" (reference code: by the number of neighbours whose
+    feature row sums to > 0, at least 1), "valid_count" (by the number of non-shadow neighbours), "none"."""
+    norm: str = "instance_stack"
+    """Normalisation after each conv/unary: "instance_stack" (reference: InstanceNorm1d without affine over the
+    whole stacked batch, so features depend on batch composition), "instance_cloud" (the same per cloud),
+    "batch" (BatchNorm1d), "group" (GroupNorm per point), "none" (a learnable bias only)."""
+    norm_groups: int = 32
+    """Groups of "group" norm (lowered to a divisor of the channel count)."""
+    norm_eps: float = 1e-5
+    """Epsilon of every normalisation."""
+    norm_momentum: float = 0.1
+    """Running-statistics momentum of "batch" norm (PyTorch convention)."""
+    leaky_slope: float = 0.1
+    """Negative slope of every leaky ReLU."""
+    shadow_distance: float = 1e6
+    """Coordinate of the far shadow point appended to the supports (metres), so shadow slots get zero influence."""
+    max_gather_elements: int = 2**25
+    """Memory bound of one KPConv chunk: queries are processed in chunks whose gathered tensors hold at most
+    this many elements (the result does not depend on it)."""
+    deform_radius: float = 5.0
+    """Only sizes the calibration histogram: ceil(4/3 π (deform_radius + 1)^3) = 905 bins."""
+    calibration_keep_ratio: float = 0.8
+    """K_l = the smallest neighbourhood size that covers this fraction of the calibration neighbourhoods."""
+    calibration_min_samples: int = 2000
+    """Calibration reads samples until every level has counted more than this many neighbourhoods."""
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -1,0 +1,486 @@
+"""KPConv preprocessing without compiled extensions: grid subsampling, radius neighbours, batch pyramid.
+
+Facts reproduced (diffpcr.md §2, "reproduce exactly"):
+
+- **Grid subsampling**, per cloud: origin o = floor(min(p)/dl)·dl per axis, voxel key floor((p − o)/dl), output
+  the barycentre of each voxel's members. In ``grid_arithmetic = "float32"`` the origin and the keys are computed
+  exactly as the reference C++ does (float coordinates, o = floor(min · (1/dl)) · dl, key = floor((p − o)/dl)),
+  which matters on 4DMatch clouds back-projected from millimetre depth: many points lie exactly on voxel faces
+  (the real moose pair gives 2040 coarse nodes in float32 arithmetic, as Lepard's export, but 2059 in float64).
+  Barycentres are accumulated in float64 (diffpcr.md §2 recommendation; the C++ sums in float32). Voxels come
+  out in ascending key order (x, then y, then z) — the reference order is a hash order, i.e. arbitrary.
+- **Level l + 1** is the grid subsampling of level l's (stored, input-dtype) barycentres at dl_{l+1} = 2·dl_l,
+  as in the reference collate; the lattices nest, so memberships equal a direct grid of the raw points up to
+  points on voxel faces, and only the barycentres differ.
+- **Radius neighbours**, per batch element: every support with d < r (strict, as nanoflann's radius search),
+  sorted by distance, indices global in the stacked support array; empty slots hold the **shadow index** = the
+  total number of stacked supports; columns cut to the level limit K_l (nearest kept). A k-d tree query with
+  k = K_l and an upper distance bound gives the same sets (missing = n); it runs here in float64 with a bound
+  inflated by 1e-6 relative, then the distances are recomputed in the configured arithmetic and cut at
+  d² < r² (float32: the reference's float r²). Equal distances (frequent: the barycentre of two points is
+  equidistant from both) are ordered by ascending index, where the reference's order is unspecified.
+- **Matrix width**: exactly K_l columns when a limit is set (the k-d tree convention above). The reference's C++
+  makes the matrix as wide as the largest count in the batch and then cuts it to K_l, which is the same K_l as
+  soon as one neighbourhood in the batch reaches K_l — always with calibrated limits (20 % of neighbourhoods
+  exceed K_l) — but on small or sparse batches it would make the zero shadow row enter the max-pool of rows that
+  are full, i.e. make a cloud's features depend on the other clouds of its batch. Without a limit the width is the
+  largest count in the batch.
+- Per level l with r_l = conv_radius · dl_l: conv neighbours (level l vs level l, r_l), pools (level l + 1 vs
+  level l, r_l), upsamples (level l vs level l + 1, 2 r_l; only the first column is used); r doubles per level.
+- **Neighbour-limit calibration** (reference ``calibrate_neighbors``): histogram of conv-neighbourhood sizes per
+  level with ceil(4/3·π·(deform_radius + 1)³) = 905 bins (sizes ≥ 905 dropped), samples read one at a time until
+  every level has counted > 2000 neighbourhoods, K_l = the smallest size covering keep_ratio = 0.8 of them.
+  The result belongs in ``BackboneConfig.neighbour_limits`` (stored, never recomputed at test time).
+
+Everything here is numpy/scipy on the CPU (a data-loader job); ``build_batch`` returns tensors on the device and
+in the dtype of its input points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Iterable, NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+from .config import BackboneConfig
+
+__all__ = [
+    "GridSubsampling",
+    "KPBatch",
+    "grid_subsample",
+    "batch_grid_subsample",
+    "radius_neighbours",
+    "build_batch",
+    "calibrate_neighbour_limits",
+    "calibration_histogram_size",
+    "cap_indices",
+    "level_grid_sizes",
+]
+
+_ARITHMETIC = {"float32": np.float32, "float64": np.float64}
+# The k-d tree runs in float64; its bound is widened by this relative margin so that every support the
+# configured arithmetic accepts (d² < r² in float32, say) is among the candidates before the exact cut.
+_TREE_BOUND_MARGIN = 1e-6
+# Candidates fetched beyond the neighbour limit, so that ties at the cut are resolved by index.
+_TIE_SPARE = 8
+
+
+class GridSubsampling(NamedTuple):
+    """points: (V, 3) voxel barycentres (input dtype and device); inverse: (N,) int64 voxel of each input point."""
+
+    points: torch.Tensor
+    inverse: torch.Tensor
+
+
+@dataclass
+class KPBatch:
+    """The stacked multi-level input of the KPConv backbone for B pairs.
+
+    Clouds are stacked src0, tgt0, src1, tgt1, ... at every level (2B clouds). L = ``num_levels``.
+
+    Fields:
+        points: L tensors (N_l, 3), the stacked points of level l (level 0 = input or its dl_0 grid).
+        neighbours: L tensors (N_l, K) int64 into ``points[l]``; shadow index N_l; rows sorted by distance.
+        pools: L − 1 tensors (N_{l+1}, K) int64 into ``points[l]`` (radius r_l); shadow N_l.
+        upsamples: L − 1 tensors (N_l, K) int64 into ``points[l+1]`` (radius 2 r_l); shadow N_{l+1}.
+        lengths: L tensors (2B,) int64, the per-cloud point counts of each level, in stacking order.
+        features: (N_0, 1) input features, constant 1 (diffpcr.md §1).
+        src_input / tgt_input: the B source / target input clouds as given to ``build_batch``.
+    """
+
+    points: list[torch.Tensor]
+    neighbours: list[torch.Tensor]
+    pools: list[torch.Tensor]
+    upsamples: list[torch.Tensor]
+    lengths: list[torch.Tensor]
+    features: torch.Tensor
+    src_input: list[torch.Tensor]
+    tgt_input: list[torch.Tensor]
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.src_input)
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.points)
+
+    def to(self, device: torch.device | str) -> "KPBatch":
+        """A copy with every tensor on ``device``."""
+        def move(value):
+            if isinstance(value, torch.Tensor):
+                return value.to(device)
+            return [v.to(device) for v in value]
+
+        return KPBatch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
+
+
+def level_grid_sizes(cfg: BackboneConfig) -> list[float]:
+    """dl_l = first_subsampling_dl · 2^l for l = 0 .. num_levels − 1, in metres."""
+    return [cfg.first_subsampling_dl * 2.0**level for level in range(cfg.num_levels)]
+
+
+def calibration_histogram_size(cfg: BackboneConfig) -> int:
+    """ceil(4/3 · π · (deform_radius + 1)³): 905 for the reference deform_radius = 5."""
+    return int(math.ceil(4.0 / 3.0 * math.pi * (cfg.deform_radius + 1.0) ** 3))
+
+
+def cap_indices(num_points: int, max_points: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Indices of a random subset of at most ``max_points`` of ``num_points`` points (reference loader cap).
+
+    Returns (min(num_points, max_points),) int64, ascending; all indices when no cap is needed. Apply the same
+    indices to every per-point array (points, s2t_flow, ...).
+    """
+    if num_points <= max_points:
+        return torch.arange(num_points)
+    return torch.randperm(num_points, generator=generator)[:max_points].sort().values
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# numpy cores
+
+
+def _check_arithmetic(arithmetic: str) -> type:
+    if arithmetic not in _ARITHMETIC:
+        raise ValueError(f"grid_arithmetic must be 'float32' or 'float64', got {arithmetic!r}")
+    return _ARITHMETIC[arithmetic]
+
+
+def _voxel_keys(points: np.ndarray, dl: float, arithmetic: str) -> np.ndarray:
+    """(N, 3) int64 voxel keys floor((p − o)/dl) with o = floor(min p / dl)·dl, in the given arithmetic."""
+    dtype = _check_arithmetic(arithmetic)
+    p = points.astype(dtype, copy=False)
+    step = dtype(dl)
+    if dtype is np.float32:
+        # The reference C++ (grid_subsampling.cpp): originCorner = floor(minCorner * (1/sampleDl)) * sampleDl
+        # and iX = floor((p.x - originCorner.x) / sampleDl), all in float.
+        origin = np.floor(p.min(axis=0) * (dtype(1.0) / step)) * step
+    else:
+        origin = np.floor(p.min(axis=0) / step) * step
+    return np.floor((p - origin) / step).astype(np.int64)
+
+
+def _grid_core(points: np.ndarray, dl: float, arithmetic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Barycentres (V, 3) float64 and inverse (N,) int64 of one cloud; voxels in ascending (x, y, z) key order."""
+    keys = _voxel_keys(points, dl, arithmetic)
+    keys -= keys.min(axis=0)  # non-negative even if rounding put a point just below the origin
+    extent = keys.max(axis=0) + 1
+    linear = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+    _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    p64 = points.astype(np.float64, copy=False)
+    sums = np.stack([np.bincount(inverse, weights=p64[:, a], minlength=counts.size) for a in range(3)], axis=1)
+    return sums / counts[:, None], inverse.astype(np.int64)
+
+
+def _neighbours_core(
+    queries: np.ndarray,
+    supports: np.ndarray,
+    q_lengths: Sequence[int],
+    s_lengths: Sequence[int],
+    radius: float,
+    limit: int | None,
+    arithmetic: str,
+) -> np.ndarray:
+    """(n, W) int64 radius neighbours of stacked queries in stacked supports, per cloud (see module notes)."""
+    from scipy.spatial import cKDTree
+
+    dtype = _check_arithmetic(arithmetic)
+    total_supports = supports.shape[0]
+    r = dtype(radius)
+    r2 = r * r
+    bound = float(radius) * (1.0 + _TREE_BOUND_MARGIN)
+    q_arith = queries.astype(dtype, copy=False)
+    s_arith = supports.astype(dtype, copy=False)
+    q64 = queries.astype(np.float64, copy=False)
+    s64 = supports.astype(np.float64, copy=False)
+
+    blocks: list[np.ndarray] = []  # (n_b, k_b) global indices, shadow = total_supports
+    q_start = s_start = 0
+    for nq, ns in zip(q_lengths, s_lengths):
+        nq, ns = int(nq), int(ns)
+        q_rows = slice(q_start, q_start + nq)
+        s_rows = slice(s_start, s_start + ns)
+        if nq == 0:
+            blocks.append(np.zeros((0, 0), dtype=np.int64))
+        elif ns == 0:
+            blocks.append(np.full((nq, 0), total_supports, dtype=np.int64))
+        else:
+            tree = cKDTree(s64[s_rows])
+            if limit is None:
+                k = int(tree.query_ball_point(q64[q_rows], bound, return_length=True).max())
+            else:
+                # A few spare candidates, so that distance ties at the cut are ordered by index too.
+                k = int(limit) + _TIE_SPARE
+            k = min(k, ns)
+            if k == 0:
+                blocks.append(np.full((nq, 0), total_supports, dtype=np.int64))
+            else:
+                _, local = tree.query(q64[q_rows], k=k, distance_upper_bound=bound)
+                local = np.asarray(local, dtype=np.int64).reshape(nq, k)
+                found = local < ns
+                safe = np.where(found, local, 0)
+                # Distances in the configured arithmetic, summed x, y, z as nanoflann's L2 adaptor does.
+                diff = s_arith[s_rows][safe] - q_arith[q_rows][:, None, :]
+                sq = (diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + diff[..., 2] * diff[..., 2]
+                keep = found & (sq < r2)
+                sq = np.where(keep, sq, np.inf)
+                # Ascending distance, ties (equal in the configured arithmetic; e.g. the barycentre of two points
+                # is equidistant from both) by ascending index: the reference's order of ties is unspecified.
+                order = np.lexsort((local, sq), axis=1)
+                local = np.take_along_axis(local, order, axis=1)
+                keep = np.take_along_axis(keep, order, axis=1)
+                block = np.where(keep, local + s_start, total_supports)
+                blocks.append(block if limit is None else block[:, :int(limit)])
+        q_start += nq
+        s_start += ns
+
+    if limit is not None:
+        width = int(limit)  # fixed: the matrix (hence max-pooling over it) does not depend on the other clouds
+    else:
+        width = 0
+        for block in blocks:
+            if block.size:
+                width = max(width, int((block < total_supports).sum(axis=1).max()))
+        width = max(width, 1)  # one (shadow) column at least, so every query has a row to gather
+    out = np.full((q_start, width), total_supports, dtype=np.int64)
+    row = 0
+    for block in blocks:
+        cols = min(width, block.shape[1])
+        out[row:row + block.shape[0], :cols] = block[:, :cols]
+        row += block.shape[0]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# public functions
+
+
+def _as_points(points: torch.Tensor, name: str) -> torch.Tensor:
+    if not isinstance(points, torch.Tensor) or points.ndim != 2 or points.shape[1] != 3:
+        shape = tuple(points.shape) if isinstance(points, torch.Tensor) else type(points).__name__
+        raise ValueError(f"{name} must be a (N, 3) float tensor, got {shape}")
+    if not points.is_floating_point():
+        raise ValueError(f"{name} must be floating point, got {points.dtype}")
+    return points
+
+
+def _numpy(points: torch.Tensor) -> np.ndarray:
+    return points.detach().cpu().numpy()
+
+
+def grid_subsample(points: torch.Tensor, dl: float, arithmetic: str = "float32") -> GridSubsampling:
+    """Barycentres of the occupied voxels of one cloud on the grid anchored at floor(min/dl)·dl.
+
+    Args:
+        points: (N, 3) float, N ≥ 1.
+        dl: voxel size (metres), > 0.
+        arithmetic: "float32" (reference C++ keys) or "float64" (exact lattice).
+
+    Returns:
+        GridSubsampling(points (V, 3) in the input dtype/device, float64-accumulated barycentres in ascending
+        voxel-key order; inverse (N,) int64, the voxel of each input point).
+    """
+    _as_points(points, "points")
+    if points.shape[0] == 0:
+        raise ValueError("grid_subsample needs at least one point, got (0, 3)")
+    if not dl > 0:
+        raise ValueError(f"grid_subsample needs dl > 0, got {dl}")
+    bary, inverse = _grid_core(_numpy(points), dl, arithmetic)
+    return GridSubsampling(
+        torch.from_numpy(bary).to(device=points.device, dtype=points.dtype),
+        torch.from_numpy(inverse).to(points.device),
+    )
+
+
+def batch_grid_subsample(
+    points: torch.Tensor, lengths: torch.Tensor, dl: float, arithmetic: str = "float32"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Grid-subsample every cloud of a stacked batch separately (each with its own origin).
+
+    Args:
+        points: (N, 3) stacked clouds; lengths: (C,) int64 counts with sum N, each ≥ 1.
+
+    Returns:
+        (points (V, 3) stacked barycentres in cloud order, lengths (C,) int64), on the input device/dtype.
+    """
+    _as_points(points, "points")
+    counts = [int(c) for c in lengths.tolist()]
+    if sum(counts) != points.shape[0] or min(counts, default=1) < 1:
+        raise ValueError(f"lengths {counts} must be positive and sum to the {points.shape[0]} stacked points")
+    p = _numpy(points)
+    out, out_lengths, start = [], [], 0
+    for count in counts:
+        bary, _ = _grid_core(p[start:start + count], dl, arithmetic)
+        out.append(bary)
+        out_lengths.append(bary.shape[0])
+        start += count
+    return (
+        torch.from_numpy(np.concatenate(out)).to(device=points.device, dtype=points.dtype),
+        torch.tensor(out_lengths, dtype=torch.long, device=points.device),
+    )
+
+
+def radius_neighbours(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    q_lengths: torch.Tensor,
+    s_lengths: torch.Tensor,
+    radius: float,
+    limit: int | None = None,
+    arithmetic: str = "float32",
+) -> torch.Tensor:
+    """Radius neighbours of stacked queries among the supports of the same cloud.
+
+    Args:
+        queries: (n, 3) stacked query clouds; supports: (m, 3) stacked support clouds.
+        q_lengths, s_lengths: (C,) int64 per-cloud counts (same C), summing to n and m.
+        radius: keep supports with distance < radius (metres).
+        limit: keep at most this many (the nearest); None = all.
+        arithmetic: "float32" (reference) or "float64" for the distance test.
+
+    Returns:
+        (n, W) int64 global support indices sorted by distance, padded with the shadow index m; W = limit, or
+        without a limit the largest neighbour count (at least 1).
+    """
+    _as_points(queries, "queries")
+    _as_points(supports, "supports")
+    ql = [int(c) for c in q_lengths.tolist()]
+    sl = [int(c) for c in s_lengths.tolist()]
+    if len(ql) != len(sl) or sum(ql) != queries.shape[0] or sum(sl) != supports.shape[0]:
+        raise ValueError(
+            f"lengths {ql} / {sl} do not describe queries {tuple(queries.shape)} / supports {tuple(supports.shape)}"
+        )
+    if limit is not None and int(limit) < 1:
+        raise ValueError(f"radius_neighbours limit must be >= 1 or None, got {limit}")
+    idx = _neighbours_core(_numpy(queries), _numpy(supports), ql, sl, radius, limit, arithmetic)
+    return torch.from_numpy(idx).to(queries.device)
+
+
+def _check_limits(cfg: BackboneConfig) -> list[int | None]:
+    if cfg.neighbour_limits is None:
+        return [None] * cfg.num_levels
+    limits = list(cfg.neighbour_limits)
+    if len(limits) < cfg.num_levels or any(int(k) < 1 for k in limits[:cfg.num_levels]):
+        raise ValueError(
+            f"neighbour_limits must hold {cfg.num_levels} positive integers (one per level), got {limits}"
+        )
+    return [int(k) for k in limits[:cfg.num_levels]]
+
+
+def _check_cfg(cfg: BackboneConfig) -> None:
+    if cfg.num_levels < 1 or not 0 <= cfg.coarse_level < cfg.num_levels:
+        raise ValueError(f"need num_levels >= 1 and 0 <= coarse_level < num_levels, got "
+                         f"{cfg.num_levels} and {cfg.coarse_level}")
+    if not cfg.first_subsampling_dl > 0 or not cfg.conv_radius > 0:
+        raise ValueError(f"first_subsampling_dl and conv_radius must be > 0, got "
+                         f"{cfg.first_subsampling_dl} and {cfg.conv_radius}")
+    _check_arithmetic(cfg.grid_arithmetic)
+
+
+def _build_pyramid(points: torch.Tensor, lengths: torch.Tensor, cfg: BackboneConfig,
+                   limits: list[int | None]) -> tuple[list, list, list, list, list]:
+    """Per-level points, neighbours, pools, upsamples and lengths of a stacked level-0 cloud set."""
+    arith = cfg.grid_arithmetic
+    dls = level_grid_sizes(cfg)
+    pts, nbrs, pools, ups, lens = [], [], [], [], []
+    for level in range(cfg.num_levels):
+        radius = cfg.conv_radius * dls[level]
+        pts.append(points)
+        lens.append(lengths)
+        nbrs.append(radius_neighbours(points, points, lengths, lengths, radius, limits[level], arith))
+        if level + 1 < cfg.num_levels:
+            pooled, pooled_lengths = batch_grid_subsample(points, lengths, dls[level + 1], arith)
+            pools.append(radius_neighbours(pooled, points, pooled_lengths, lengths, radius, limits[level], arith))
+            ups.append(radius_neighbours(points, pooled, lengths, pooled_lengths, 2.0 * radius, limits[level], arith))
+            points, lengths = pooled, pooled_lengths
+    return pts, nbrs, pools, ups, lens
+
+
+def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg: BackboneConfig) -> KPBatch:
+    """Stack B pairs (src0, tgt0, src1, tgt1, ...) and build the KPConv pyramid of ``cfg``.
+
+    Args:
+        src_list: B source clouds (N_i, 3) float, N_i ≥ 1; tgt_list: B target clouds (M_i, 3). All on one device;
+            the first cloud's dtype is used for every level (float32 as in the reference).
+        cfg: backbone config (grid sizes, radii, ``neighbour_limits`` K_l, ``grid_arithmetic``,
+            ``subsample_input``). Inputs are not capped here: apply ``cap_indices`` beforehand.
+
+    Returns:
+        KPBatch (see its fields); tensors on the input device.
+    """
+    if not isinstance(src_list, (list, tuple)) or not isinstance(tgt_list, (list, tuple)):
+        raise ValueError("build_batch expects lists of (N, 3) tensors for src_list and tgt_list")
+    if len(src_list) != len(tgt_list) or len(src_list) == 0:
+        raise ValueError(f"build_batch needs B >= 1 sources and as many targets, got {len(src_list)} and "
+                         f"{len(tgt_list)}")
+    _check_cfg(cfg)
+    limits = _check_limits(cfg)
+    first = _as_points(src_list[0], "src_list[0]")
+    dtype, device = first.dtype, first.device
+    clouds = []
+    for i, (src, tgt) in enumerate(zip(src_list, tgt_list)):
+        for name, cloud in ((f"src_list[{i}]", src), (f"tgt_list[{i}]", tgt)):
+            _as_points(cloud, name)
+            if cloud.shape[0] == 0:
+                raise ValueError(f"{name} is empty, got {tuple(cloud.shape)}")
+            clouds.append(cloud.to(device=device, dtype=dtype))
+    lengths = torch.tensor([c.shape[0] for c in clouds], dtype=torch.long, device=device)
+    points = torch.cat(clouds)
+    if cfg.subsample_input:
+        points, lengths = batch_grid_subsample(points, lengths, cfg.first_subsampling_dl, cfg.grid_arithmetic)
+    pts, nbrs, pools, ups, lens = _build_pyramid(points, lengths, cfg, limits)
+    return KPBatch(
+        points=pts,
+        neighbours=nbrs,
+        pools=pools,
+        upsamples=ups,
+        lengths=lens,
+        features=torch.ones(pts[0].shape[0], 1, dtype=dtype, device=device),
+        src_input=list(src_list),
+        tgt_input=list(tgt_list),
+    )
+
+
+def calibrate_neighbour_limits(samples: Iterable, cfg: BackboneConfig) -> list[int]:
+    """Per-level neighbour limits K_l from the conv-neighbourhood sizes of training samples (reference rule).
+
+    Args:
+        samples: an iterable of samples, each a (N, 3) cloud or a (src (N, 3), tgt (M, 3)) pair; read one at a
+            time until every level has counted more than ``cfg.calibration_min_samples`` neighbourhoods.
+        cfg: backbone config; its own ``neighbour_limits`` are ignored (the histogram size, 905, caps them).
+
+    Returns:
+        num_levels ints: K_l = the smallest size s with (#neighbourhoods of size ≤ s) ≥ keep_ratio · total,
+        sizes ≥ the histogram length not counted. Store them in ``cfg.neighbour_limits``.
+    """
+    _check_cfg(cfg)
+    hist_n = calibration_histogram_size(cfg)
+    hists = np.zeros((cfg.num_levels, hist_n), dtype=np.int64)
+    seen = 0
+    for sample in samples:
+        if isinstance(sample, torch.Tensor):
+            clouds = [_as_points(sample, "sample")]
+        else:
+            clouds = [_as_points(c, "sample cloud") for c in sample]
+        dtype, device = clouds[0].dtype, clouds[0].device
+        clouds = [c.to(device=device, dtype=dtype) for c in clouds]
+        lengths = torch.tensor([c.shape[0] for c in clouds], dtype=torch.long, device=device)
+        points = torch.cat(clouds)
+        if cfg.subsample_input:
+            points, lengths = batch_grid_subsample(points, lengths, cfg.first_subsampling_dl, cfg.grid_arithmetic)
+        _, nbrs, _, _, _ = _build_pyramid(points, lengths, cfg, [hist_n] * cfg.num_levels)
+        for level, nbr in enumerate(nbrs):
+            counts = (nbr < nbr.shape[0]).sum(dim=1).cpu().numpy()
+            hists[level] += np.bincount(counts, minlength=hist_n)[:hist_n]
+        seen += 1
+        if hists.sum(axis=1).min() > cfg.calibration_min_samples:
+            break
+    if seen == 0:
+        raise ValueError("calibrate_neighbour_limits needs at least one sample, got an empty iterable")
+    cumsum = np.cumsum(hists, axis=1)
+    limits = (cumsum < cfg.calibration_keep_ratio * cumsum[:, -1:]).sum(axis=1)
+    return [max(1, int(k)) for k in limits]
