@@ -80,13 +80,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", default=[], help="run only these benchmarks (ndp, ...)")
     p.set_defaults(func=cmd_bench)
 
-    try:  # synth/convert live in their own module; the CLI works without them
-        from .synth.cli import register as register_synth
-    except ImportError:
-        register_synth = None
-    if register_synth is not None:
-        register_synth(sub, common)
+    from .synth.cli import register as register_synth
+
+    register_synth(sub, [_common()])
+    _register_plugin_commands(sub)
     return parser
+
+
+def _register_plugin_commands(sub) -> None:
+    """Commands contributed by plugin packages (``nonrigid.commands`` entry points, e.g. ``train``).
+
+    Each entry point is ``register(subparsers, parents)`` (parents: the common option parsers) and
+    adds its own sub-parser with a ``func(args) -> int`` default. A plugin that fails to import is reported, not fatal.
+    """
+    from importlib import metadata
+
+    for ep in sorted(metadata.entry_points(group="nonrigid.commands"), key=lambda e: e.name):
+        try:
+            register = ep.load()
+        except ImportError as exc:
+            p = sub.add_parser(ep.name, help=f"(unavailable: {exc})")
+            p.set_defaults(func=lambda args, exc=exc, name=ep.name: _unavailable(name, exc))
+            continue
+        register(sub, [_common()])  # a fresh parent each: argparse's resolve handler mutates it
+
+
+def _unavailable(name: str, exc: Exception) -> int:
+    raise InputError(name, f"command unavailable: {exc}")
 
 
 def _config(args, base: dict | None = None) -> dict:

@@ -116,6 +116,8 @@ def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str 
         row: dict = {"pair": ref.name}
         try:
             pair = load_4dmatch_npz(ref.path, max_points=pipeline.io_cfg.max_points, seed=config["seed"], name=ref.name)
+            if not pair.has_gt:
+                raise InputError(ref.path, "has no ground-truth flow (has_gt_flow is false): nothing to evaluate")
             result = pipeline.run(pair, seed=pair_run_seed(ref.name, config["seed"]))
             metrics = result.metrics or {}
             row.update(status="ok", **metrics)

@@ -151,6 +151,8 @@ def filter_pairs(refs: list[PairRef], cfg: FilterConfig, progress: bool = True) 
     for ref in tqdm(refs, desc="filter", disable=not progress, unit="pair"):
         try:
             pair = load_4dmatch_npz(ref.path, max_points=None, name=ref.name)
+            if not pair.has_gt:
+                raise InputError(ref.path, "has no ground-truth flow: the rigid-fit residual is undefined")
         except InputError as exc:
             rows.append({"pair": ref.name, "error": str(exc), "kept": False})
             continue

@@ -195,6 +195,8 @@ def load_4dmatch_npz(
         corr = np.asarray(data["correspondences"]).reshape(-1, 2).astype(np.int64) if "correspondences" in keys else None
         metric_index = np.asarray(data["metric_index"]).reshape(-1).astype(np.int64) if "metric_index" in keys else None
         overlap = float(np.asarray(data["s_overlap_rate"])) if "s_overlap_rate" in keys else None
+        # converted captures without scene flow say so (nonrigid.convert): no ground truth then
+        has_gt_flow = bool(np.asarray(data["has_gt_flow"])) if "has_gt_flow" in keys else True
     src = np.asarray(arrays["s_pc"], dtype=np.float64)
     tgt = np.asarray(arrays["t_pc"], dtype=np.float64)
     flow = np.asarray(arrays["s2t_flow"], dtype=np.float64)
@@ -237,11 +239,12 @@ def load_4dmatch_npz(
     def t(x, dtype=torch.float32):
         return None if x is None else torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
 
-    meta = {"path": str(path), "format": "4dmatch"}
+    meta = {"path": str(path), "format": "4dmatch", "has_gt_flow": has_gt_flow}
     if overlap is not None:
         meta["overlap"] = overlap
     return PointCloudPair(
-        src=t(src), tgt=t(tgt), name=name, gt_s2t_flow=t(flow), gt_rot=t(rot), gt_trans=t(trans),
+        src=t(src), tgt=t(tgt), name=name, gt_s2t_flow=t(flow) if has_gt_flow else None, gt_rot=t(rot),
+        gt_trans=t(trans),
         gt_correspondences=t(corr, torch.long), metric_index=t(metric_index, torch.long), meta=meta,
     )
 

@@ -62,3 +62,14 @@ def test_eval_manifest_selects_pairs(folder, tmp_path):
     summary = run_eval(str(folder), resolve_config(backend="identity"), tmp_path / "o", manifest=str(manifest),
                        progress=False)
     assert summary["pairs"] == 2 and "manifest_hash" in summary
+
+
+def test_eval_refuses_pairs_without_ground_truth(folder, tmp_path):
+    import numpy as np
+
+    path = folder / "bear" / "cam1_0000_cam2_0010.npz"
+    np.savez(path.with_name("cam1_0005_cam2_0015.npz"), **dict(np.load(path)), has_gt_flow=np.asarray(False))
+    run_eval(str(folder), resolve_config(backend="identity"), tmp_path / "o", progress=False)
+    rows = {r["pair"]: r for r in read_results(tmp_path / "o" / "results.jsonl")}
+    assert rows["bear/cam1_0005_cam2_0015.npz"]["status"] == "error"
+    assert "no ground-truth flow" in rows["bear/cam1_0005_cam2_0015.npz"]["error"]

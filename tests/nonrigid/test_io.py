@@ -162,3 +162,11 @@ def test_lepard_export_reader(testdata):
     np.testing.assert_allclose(corr.tgt_points.numpy(), data["tgt_pcd"][0][match[:, 2]])
     assert corr.meta["ir_mask"].shape == (455,)
     assert torch.all(corr.confidence == 1)
+
+
+def test_converted_pair_without_flow_has_no_gt(tmp_path):
+    path = make_pair_npz(tmp_path / "p.npz", n=100)
+    data = dict(np.load(path))
+    np.savez(tmp_path / "noflow.npz", **data, has_gt_flow=np.asarray(False))
+    pair = load_4dmatch_npz(tmp_path / "noflow.npz")
+    assert not pair.has_gt and pair.gt_flow is None
