@@ -32,11 +32,6 @@ def level_widths(cfg: BackboneConfig) -> list[int]:
     return [2 * cfg.first_feats * 2**level for level in range(cfg.num_levels)]
 
 
-def _segments(lengths: torch.Tensor) -> Segments:
-    ids = torch.repeat_interleave(torch.arange(lengths.numel(), device=lengths.device), lengths)
-    return Segments(ids, int(lengths.numel()))
-
-
 class KPFCNBackbone(nn.Module):
     """KPConv encoder + coarse head. ``forward(batch: KPBatch) -> CoarseFeatures`` (padded per pair)."""
 
@@ -78,7 +73,7 @@ class KPFCNBackbone(nn.Module):
             raise ValueError(f"batch is {batch.features.dtype} on {batch.features.device}, the backbone "
                              f"{param.dtype} on {param.device}: build the batch from points of the model's dtype")
         # Cloud ids of every row, needed by the per-cloud norm only.
-        segs = [_segments(lengths) if cfg.norm == "instance_cloud" else None for lengths in batch.lengths]
+        segs = [Segments(tuple(lengths.tolist())) if cfg.norm == "instance_cloud" else None for lengths in batch.lengths]
         pts, nbrs = batch.points, batch.neighbours
 
         # Kernel influences depend on geometry only: convolutions sharing a level's neighbours reuse them.

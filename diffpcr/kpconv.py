@@ -65,10 +65,9 @@ _RESTARTS = 2
 
 
 class Segments(NamedTuple):
-    """Cloud membership of the rows of one level: ids (N,) int64 in [0, count), count = number of clouds."""
+    """Cloud membership of the rows of one level: the rows are stacked cloud after cloud, ``lengths[c]`` rows each."""
 
-    ids: torch.Tensor
-    count: int
+    lengths: tuple[int, ...]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -391,15 +390,15 @@ class Norm(nn.Module):
             var = (centred * centred).mean(dim=0, keepdim=True)  # biased, as InstanceNorm1d
             return centred * torch.rsqrt(var + self.eps)
         if self.kind == "instance_cloud":
-            if segments is None:
-                raise ValueError("norm 'instance_cloud' needs the cloud segments of the rows")
-            ids, count = segments
-            n = torch.zeros(count, 1, dtype=x.dtype, device=x.device).index_add_(
-                0, ids, torch.ones_like(x[:, :1])).clamp_min(1)
-            mean = torch.zeros(count, x.shape[1], dtype=x.dtype, device=x.device).index_add_(0, ids, x) / n
-            centred = x - mean[ids]
-            var = torch.zeros_like(mean).index_add_(0, ids, centred * centred) / n
-            return centred * torch.rsqrt(var + self.eps)[ids]
+            if segments is None or sum(segments.lengths) != x.shape[0]:
+                raise ValueError(f"norm 'instance_cloud' needs the cloud segments of the {x.shape[0]} rows, got "
+                                 f"{None if segments is None else segments.lengths}")
+            parts = []
+            for part in x.split(list(segments.lengths)):  # one vectorised normalisation per cloud
+                centred = part - part.mean(dim=0, keepdim=True)
+                var = (centred * centred).mean(dim=0, keepdim=True)
+                parts.append(centred * torch.rsqrt(var + self.eps))
+            return torch.cat(parts)
         if self.kind == "none":
             return x + self.bias
         return self.inner(x)

@@ -156,8 +156,7 @@ def _cfg(**kw):
 def test_norms_against_torch_twins():
     gen = torch.Generator().manual_seed(4)
     x = torch.randn(30, 8, generator=gen, dtype=torch.float64)
-    ids = torch.tensor([0] * 12 + [1] * 18)
-    segs = Segments(ids, 2)
+    segs = Segments((12, 18))
     stack = Norm(8, _cfg(norm="instance_stack")).double()
     ref = F.instance_norm(x.T.unsqueeze(0), eps=1e-5).squeeze(0).T
     assert (stack(x) - ref).abs().max() < 1e-12
@@ -167,6 +166,8 @@ def test_norms_against_torch_twins():
     assert (cloud(x, segs) - ref).abs().max() < 1e-12
     with pytest.raises(ValueError, match="segments"):
         cloud(x)
+    with pytest.raises(ValueError, match="segments"):
+        cloud(x, Segments((12, 17)))
     group = Norm(8, _cfg(norm="group", norm_groups=4)).double()
     assert (group(x) - F.group_norm(x, 4, eps=1e-5)).abs().max() < 1e-12
     assert isinstance(Norm(8, _cfg(norm="batch")).inner, torch.nn.BatchNorm1d)
