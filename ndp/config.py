@@ -55,6 +55,8 @@ class NDPConfig:
     """An iteration counts as stalled when |L_prev - L| < rel_tol * L_prev."""
     patience: int = 15
     """A level stops when its stalled count reaches this; the count is cumulative (never reset) within a level."""
+    patience_reset: bool = False
+    """Reset the stalled count after every non-stalled iteration (consecutive stalls); False is the reference's cumulative count."""
     initial_prev_loss: float = 1e6
     """L_prev before the first iteration of a level (the reference's 1e+6)."""
     samples: int = 2000
@@ -137,11 +139,14 @@ PRESETS: dict[str, dict] = {
     # NDP of the paper (config/NDP.yaml): chamfer only, 9 levels.
     "reference": {"loss": "chamfer", "levels": 9},
     # LNDP (config/LNDP.yaml): landmark loss only, 10 levels; trunc_cd kept for w_cd > 0.
-    "lndp": {"loss": "landmark", "levels": 10, "w_cd": 0.0, "trunc_cd": 0.25},
+    # Departure: stop_loss 1e-6 instead of 1e-4. The landmark loss is a mean SQUARED distance, so
+    # the reference's 1e-4 stops every level once the RMS residual is below 1 cm (0.1 mm for the
+    # L1 chamfer it was written for); 1e-6 is an RMS of 1 mm.
+    "lndp": {"loss": "landmark", "levels": 10, "w_cd": 0.0, "trunc_cd": 0.25, "stop_loss": 1e-6},
     # Landmarks plus a truncated chamfer term: fills regions without landmarks (partial overlap)
     # and tolerates a learned matcher's outliers through the Geman-McClure penalty.
     "mixed": {
-        "loss": "mixed", "levels": 10, "w_cd": 0.01, "trunc_cd": 0.25,
+        "loss": "mixed", "levels": 10, "w_cd": 0.01, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.05, "landmark_scale_adaptive": 3.0,
         "use_confidence": True,
     },

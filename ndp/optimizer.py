@@ -38,19 +38,22 @@ class EarlyStopper:
     |L_prev − L| < ``rel_tol``·L_prev the stall count grows by one and is NEVER reset; stop when
     it reaches ``patience``; otherwise L_prev = L and the caller steps. L_prev starts at
     ``initial`` (1e6). A non-finite L stops at once (the reference would step on it).
+    ``reset=True`` (an option, not the reference) zeroes the count after a non-stalled loss, so
+    only ``patience`` consecutive stalls stop.
     """
 
     def __init__(self, stop_loss: float = 1e-4, rel_tol: float = 1e-3, patience: int = 15,
-                 initial: float = 1e6) -> None:
+                 initial: float = 1e6, reset: bool = False) -> None:
         self.stop_loss = float(stop_loss)
         self.rel_tol = float(rel_tol)
         self.patience = int(patience)
         self.prev = float(initial)
+        self.reset = bool(reset)
         self.count = 0
 
     @classmethod
     def from_config(cls, cfg: NDPConfig) -> "EarlyStopper":
-        return cls(cfg.stop_loss, cfg.rel_tol, cfg.patience, cfg.initial_prev_loss)
+        return cls(cfg.stop_loss, cfg.rel_tol, cfg.patience, cfg.initial_prev_loss, cfg.patience_reset)
 
     def update(self, loss: float) -> Optional[str]:
         """The reason to stop before stepping on ``loss`` ("stop_loss", "patience", "non_finite"), or None."""
@@ -60,6 +63,8 @@ class EarlyStopper:
             return STOP_LOSS
         if abs(self.prev - loss) < self.rel_tol * self.prev:
             self.count += 1
+        elif self.reset:
+            self.count = 0
         if self.count >= self.patience:
             return STOP_PATIENCE
         self.prev = loss

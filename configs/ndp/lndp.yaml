@@ -16,9 +16,10 @@ warp_chunk: 65536
 # optimiser (per level, coarse to fine)
 lr: 0.01
 max_iters: 500
-stop_loss: 0.0001         # on the mean SQUARED landmark distance: an RMS residual of 1 cm
+stop_loss: 1.0e-6         # departure: LNDP's 1e-4 on this mean SQUARED distance stops at 1 cm RMS
 rel_tol: 0.001
 patience: 15
+patience_reset: false
 initial_prev_loss: 1000000.0
 samples: 2000             # used by the chamfer term (mixed mode or the fallback)
 seed: 0

@@ -18,6 +18,7 @@ max_iters: 500
 stop_loss: 0.0001         # stop when the loss is below this
 rel_tol: 0.001            # |L_prev - L| < rel_tol * L_prev counts as a stall ...
 patience: 15              # ... and the level stops at this many stalls (cumulative, never reset)
+patience_reset: false     # true: count consecutive stalls only (not the reference)
 initial_prev_loss: 1000000.0
 samples: 2000             # random points per cloud, drawn once
 seed: 0

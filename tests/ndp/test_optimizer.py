@@ -40,8 +40,10 @@ def test_stopper_counter_is_cumulative_never_reset():
         value = value if i % 2 == 0 else value * 0.9
         seq.append(value)
     assert run_stopper(seq) == (29, "patience")
-    # a reset-on-progress rule would never stop on this sequence
     assert run_stopper(seq, patience=16) == (31, "patience")
+    # the optional reset-on-progress rule never stops on this sequence
+    assert run_stopper(seq, reset=True) == (None, None)
+    assert run_stopper([0.3] * 100, reset=True) == (15, "patience")
 
 
 def test_stopper_updates_prev_loss_on_every_evaluation():
