@@ -472,7 +472,9 @@ def calibrate_neighbour_limits(samples: Iterable, cfg: BackboneConfig) -> list[i
         points = torch.cat(clouds)
         if cfg.subsample_input:
             points, lengths = batch_grid_subsample(points, lengths, cfg.first_subsampling_dl, cfg.grid_arithmetic)
-        _, nbrs, _, _, _ = _build_pyramid(points, lengths, cfg, [hist_n] * cfg.num_levels)
+        # Uncapped neighbours; sizes >= hist_n fall out of the histogram exactly as the reference's cap at hist_n
+        # followed by bincount(...)[:hist_n] drops them.
+        _, nbrs, _, _, _ = _build_pyramid(points, lengths, cfg, [None] * cfg.num_levels)
         for level, nbr in enumerate(nbrs):
             counts = (nbr < nbr.shape[0]).sum(dim=1).cpu().numpy()
             hists[level] += np.bincount(counts, minlength=hist_n)[:hist_n]
