@@ -7,5 +7,5 @@ config, rotary, transformer, sinkhorn, soft_procrustes, matching, lepard, denois
 
 __all__ = [
     "config", "rotary", "transformer", "sinkhorn", "soft_procrustes", "matching", "lepard", "denoiser",
-    "diffusion", "losses", "gt", "types",
+    "diffusion", "losses", "gt", "types", "model", "data", "train", "matcher", "bench",
 ]

@@ -1,0 +1,106 @@
+# Diff-PCR matcher, preset "small": trainable on 2 CPU cores (d = 96, a 0.02 m first grid, Adam).
+# It mirrors diffpcr.config.presets()["small"] field by field (tests/diffpcr/test_model.py keeps them equal);
+#   nonrigid train --config configs/diffpcr/small.yaml --data DIR --out RUN
+# backbone.neighbour_limits: null = calibrated once from the training data at the start of a fresh run.
+backbone:
+  first_subsampling_dl: 0.02
+  subsample_input: false
+  num_levels: 4
+  coarse_level: 2
+  conv_radius: 2.5
+  kp_extent: 2.0
+  num_kernel_points: 15
+  kernel_radius_ratio: 0.66
+  kernel_seed: 0
+  first_feats: 32
+  feature_dim: 96
+  neighbour_limits: null
+  max_points: 8000
+  grid_arithmetic: float32
+  neighbour_normalisation: positive_count
+  norm: instance_stack
+  norm_groups: 32
+  norm_eps: 1.0e-05
+  norm_momentum: 0.1
+  leaky_slope: 0.1
+  shadow_distance: 1000000.0
+  max_gather_elements: 33554432
+  deform_radius: 5.0
+  calibration_keep_ratio: 0.8
+  calibration_min_samples: 2000
+transformer:
+  feature_dim: 96
+  n_heads: 4
+  layer_types:
+  - self
+  - cross
+  - positioning
+  - self
+  - cross
+  rotary_voxel: 0.08
+  rotary_base: 10000.0
+  sinkhorn_iters: 3
+  dustbin_init: 1.0
+  max_condition_num: 40.0
+  topk_sample_rate: 1.0
+  procrustes_weight_eps: 0.0001
+  compat_official: false
+denoiser:
+  feature_dim: 96
+  n_heads: 4
+  n_layers: 4
+  rotary_voxel: 0.08
+  rotary_base: 10000.0
+  sinkhorn_iters: 3
+  dustbin_init: 1.0
+  max_condition_num: 40.0
+  topk_sample_rate: 1.0
+  procrustes_weight_eps: 0.0001
+  use_timestep: true
+  timestep_base: 10000.0
+  compat_official: false
+diffusion:
+  num_steps: 1000
+  cosine_s: 0.008
+  max_beta: 0.999
+  t_per_sample: true
+sampler:
+  steps: 20
+  eta: 0.0
+  init: gaussian
+  start_step: null
+  compat_official: false
+correspondence:
+  threshold: 0.2
+  mutual: true
+loss:
+  focal_alpha: 0.25
+  focal_gamma: 2.0
+  focal_eps: 1.0e-06
+  focal_balanced: false
+  matching_weight: 1.0
+  warp_weight: 0.1
+  simple_weight: 1.0
+  positioning_weight: 1.0
+  warp_min_recall: 0.01
+  recall_threshold: 0.2
+  gt_match_radius: 0.048
+  gt_flow_k: 3
+  gt_flow_min_dist: 1.0e-10
+train:
+  optimizer: adam
+  lr: 0.001
+  momentum: 0.93
+  adam_betas:
+  - 0.9
+  - 0.999
+  weight_decay: 0.0
+  lr_decay: 0.97
+  batch_size: 2
+  epochs: 20
+  grad_clip_norm: 10.0
+  skip_nonfinite_grad: true
+  augment_rotation_prob: 0.5
+  augment_noise: 0.002
+  seed: 0
+preset: small

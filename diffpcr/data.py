@@ -1,0 +1,247 @@
+"""Training data of the Diff-PCR matcher: 4DMatch-format pairs, augmentation, collation into the backbone batch.
+
+Layout (as written by ``nonrigid synth`` and the 4DMatch download): ``DIR/<split>/<shape>/<pair>.npz``; a split
+folder is ``DIR/train``, ``DIR/val``, ``DIR/test``; a folder without split sub-folders is one split by itself
+(:func:`split_root`). Pairs are found with ``nonrigid.fourdmatch.find_pairs`` (sorted names) and read with
+``nonrigid.io.load_4dmatch_npz`` (relation R·(s + s2t_flow) + t ≈ t_pc; the flow is subsampled with the points).
+
+Augmentation (diffpcr.md §1, Lepard's 4DMatch loader), in float64:
+- with probability ``TrainConfig.augment_rotation_prob`` a rotation A = Euler zyx, angles uniform in [0, 2π)³, is
+  applied to the source or to the target (a fair coin picks which). Source: s' = A s, the deformed source
+  A(s + f) stays consistent, R' = R Aᵀ. Target: t_pc' = A t_pc, R' = A R, t' = A t. The official loader always
+  rotates one of the two (probability 1); here the field is the probability that a rotation happens at all, so a
+  preset can switch rotations off (documented in docs/DIFFPCR.md).
+- uniform noise (u − 0.5)·a on every source and target point (a = ``augment_noise``); as in the official
+  loader the flow is recomputed as (deformed source) − (noisy source), so the GT target positions do not move.
+
+Randomness is a function of (seed, epoch, index) only, so a resumed run and any number of loader workers see the
+same samples.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+import numpy as np
+import torch
+
+from nonrigid.errors import InputError
+from nonrigid.fourdmatch import PairRef, find_pairs
+from nonrigid.io import load_4dmatch_npz
+from nonrigid.types import PointCloudPair
+
+from .config import BackboneConfig, DiffPCRConfig
+from .preprocess import KPBatch, build_batch
+
+__all__ = [
+    "SPLIT_NAMES",
+    "split_root",
+    "PairSample",
+    "TrainBatch",
+    "random_rotation",
+    "augment_pair",
+    "FourDMatchPairs",
+    "Collate",
+    "collate",
+]
+
+SPLIT_NAMES = ("train", "val", "test")
+"""Split folder names of the 4DMatch layout (``nonrigid.synth.SPLITS`` writes the same)."""
+
+
+def split_root(data: str | Path, split: str) -> Path:
+    """The folder holding ``split`` under ``data``: ``data/<split>`` when it exists; ``data`` itself when it has
+    no split folder at all (a flat folder of pairs). InputError when ``data`` is missing, or has split folders
+    but not this one."""
+    root = Path(data)
+    if not root.exists():
+        raise InputError(root, "no such folder")
+    if root.is_file():
+        return root
+    if (root / split).is_dir():
+        return root / split
+    present = [name for name in SPLIT_NAMES if (root / name).is_dir()]
+    if present:
+        raise InputError(root, f"has split folder(s) {', '.join(present)} but no {split!r}")
+    return root
+
+
+@dataclass
+class PairSample:
+    """One pair ready for the network (float32 tensors on the CPU).
+
+    Fields:
+        src: (N, 3) source points; tgt: (M, 3) target points.
+        s2t_flow: (N, 3) non-rigid flow of the source points (R(src + s2t_flow) + t ≈ target frame).
+        rot: (3, 3), trans: (3,) the rigid part.
+        name: the pair's name relative to its split folder.
+    """
+
+    src: torch.Tensor
+    tgt: torch.Tensor
+    s2t_flow: torch.Tensor
+    rot: torch.Tensor
+    trans: torch.Tensor
+    name: str
+
+
+@dataclass
+class TrainBatch:
+    """B pairs collated for ``DiffPCR.training_step``.
+
+    Fields:
+        kp: the backbone input (``diffpcr.preprocess.build_batch`` of the B sources and targets).
+        dense_src: B tensors (N_b, 3), the source points (the dense side of the coarse GT flow, diffpcr.md §9).
+        s2t_flow: B tensors (N_b, 3), their flow.
+        rot: (B, 3, 3), trans: (B, 3) the rigid parts.
+        names: B pair names.
+    """
+
+    kp: KPBatch
+    dense_src: list
+    s2t_flow: list
+    rot: torch.Tensor
+    trans: torch.Tensor
+    names: list
+
+    @property
+    def batch_size(self) -> int:
+        return len(self.names)
+
+    def to(self, device: torch.device | str) -> "TrainBatch":
+        """A copy with every tensor on ``device``."""
+        return TrainBatch(
+            kp=self.kp.to(device),
+            dense_src=[x.to(device) for x in self.dense_src],
+            s2t_flow=[x.to(device) for x in self.s2t_flow],
+            rot=self.rot.to(device),
+            trans=self.trans.to(device),
+            names=list(self.names),
+        )
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """(3, 3) float64 rotation from Euler angles (z, y, x) drawn uniformly in [0, 2π)³ (Lepard's augmentation)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("zyx", rng.random(3) * 2.0 * math.pi).as_matrix()
+
+
+def augment_pair(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    s2t_flow: np.ndarray,
+    rot: np.ndarray,
+    trans: np.ndarray,
+    rng: np.random.Generator,
+    rotation_prob: float,
+    noise: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Random rotation of the source or the target and uniform point noise (module docstring).
+
+    Args:
+        src: (N, 3), tgt: (M, 3), s2t_flow: (N, 3), rot: (3, 3), trans: (3,) float64 arrays.
+        rng: the sample's generator; rotation_prob: probability of a rotation; noise: amplitude a (metres).
+
+    Returns:
+        (src, tgt, s2t_flow, rot, trans) new arrays with R'·(src' + s2t_flow') + t' = A·(old target position)
+        for the rotated frame, i.e. the 4DMatch relation still holds.
+    """
+    if src.shape != s2t_flow.shape or src.ndim != 2 or src.shape[1] != 3 or tgt.ndim != 2 or tgt.shape[1] != 3:
+        raise ValueError(f"augment_pair expects src/s2t_flow (N, 3) and tgt (M, 3), got {src.shape}, "
+                         f"{s2t_flow.shape}, {tgt.shape}")
+    deformed = src + s2t_flow
+    rot, trans = rot.copy(), trans.reshape(3).copy()
+    if rng.random() < rotation_prob:
+        a = random_rotation(rng)
+        if rng.random() < 0.5:  # a fair coin: rotate the source ...
+            src, deformed = src @ a.T, deformed @ a.T
+            rot = rot @ a.T
+        else:  # ... or the target
+            tgt = tgt @ a.T
+            rot, trans = a @ rot, a @ trans
+    src = src + (rng.random(src.shape) - 0.5) * noise
+    tgt = tgt + (rng.random(tgt.shape) - 0.5) * noise
+    return src, tgt, deformed - src, rot, trans
+
+
+class FourDMatchPairs(torch.utils.data.Dataset):
+    """The pairs of one split folder as :class:`PairSample` s.
+
+    Args:
+        root: a split folder (see :func:`split_root`) or one .npz file.
+        cfg: the matcher config (``backbone.max_points`` caps each cloud at load time, ``train.augment_*``).
+        augment: apply :func:`augment_pair` (training) or not (validation, calibration).
+        seed: base seed; the sample of (epoch, index) is a pure function of (seed, epoch, index).
+    """
+
+    def __init__(self, root: str | Path, cfg: DiffPCRConfig, *, augment: bool, seed: int = 0):
+        self.root = Path(root)
+        self.refs: list[PairRef] = find_pairs(self.root)
+        self.cfg = cfg
+        self.augment = bool(augment)
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose random draws (subsets, rotations, noise) ``__getitem__`` returns."""
+        self.epoch = int(epoch)
+
+    def _load_seed(self) -> int:
+        # Training draws a new random subset of an oversized cloud each epoch (the official loader draws one per
+        # access); evaluation keeps the name-seeded subset of load_4dmatch_npz.
+        if not self.augment:
+            return self.seed
+        return int(np.random.SeedSequence([self.seed, self.epoch]).generate_state(1)[0])
+
+    def load_pair(self, index: int) -> PointCloudPair:
+        """The pair ``index`` as loaded (capped at ``backbone.max_points``, no augmentation)."""
+        ref = self.refs[index]
+        return load_4dmatch_npz(ref.path, max_points=self.cfg.backbone.max_points, seed=self._load_seed(),
+                                name=ref.name)
+
+    def __getitem__(self, index: int) -> PairSample:
+        pair = self.load_pair(index)
+        rot, trans = pair.gt_rigid()
+        arrays = [x.double().numpy() for x in (pair.src, pair.tgt, pair.gt_s2t_flow, rot, trans)]
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+            t = self.cfg.train
+            arrays = augment_pair(*arrays, rng=rng, rotation_prob=t.augment_rotation_prob, noise=t.augment_noise)
+        src, tgt, flow, rot, trans = (torch.from_numpy(np.ascontiguousarray(x)).float() for x in arrays)
+        return PairSample(src=src, tgt=tgt, s2t_flow=flow, rot=rot, trans=trans.reshape(3), name=pair.name)
+
+    def clouds(self):
+        """(src, tgt) of every pair in order, unaugmented: the input of ``calibrate_neighbour_limits``."""
+        for i in range(len(self)):
+            pair = self.load_pair(i)
+            yield pair.src, pair.tgt
+
+
+def collate(samples: list[PairSample], cfg: BackboneConfig) -> TrainBatch:
+    """Stack B samples into a :class:`TrainBatch` (``build_batch`` with cfg's grids and neighbour limits)."""
+    if not samples:
+        raise ValueError("collate needs at least one sample, got 0")
+    kp = build_batch([s.src for s in samples], [s.tgt for s in samples], cfg)
+    return TrainBatch(
+        kp=kp,
+        dense_src=[s.src for s in samples],
+        s2t_flow=[s.s2t_flow for s in samples],
+        rot=torch.stack([s.rot for s in samples]),
+        trans=torch.stack([s.trans for s in samples]),
+        names=[s.name for s in samples],
+    )
+
+
+@dataclass(frozen=True)
+class Collate:
+    """A picklable ``collate_fn`` for ``torch.utils.data.DataLoader`` workers: ``collate(samples, cfg)``."""
+
+    cfg: BackboneConfig
+
+    def __call__(self, samples: list[PairSample]) -> TrainBatch:
+        return collate(samples, self.cfg)

@@ -1,0 +1,142 @@
+"""The ``diffpcr`` and ``oneshot`` matcher plugins (entry points ``nonrigid.matchers``).
+
+Built as ``Plugin(options, *, device, seed)`` by ``nonrigid.registry.build_matcher``; ``match(pair) -> Correspondences``.
+
+Options (``--set matcher.KEY=VALUE``):
+- ``weights``: a checkpoint written by ``nonrigid train`` (default: the shipped ``diffpcr/weights/diffpcr_small.pt``
+  when it exists);
+- ``preset``: when given, the checkpoint must have been trained with this preset;
+- ``steps`` (20), ``eta`` (0.0), ``init`` (gaussian | backbone), ``start_step`` (None = T − 1), ``compat_official``
+  — every field of ``SamplerConfig`` (``diffpcr`` only; defaults: the checkpoint config's sampler, which is the
+  paper's 20 / 0.0 / gaussian for both presets);
+- ``threshold`` (0.2), ``mutual`` (true): correspondence extraction (defaults from the checkpoint config);
+- ``max_points``: cap on points per cloud fed to the network (default: the checkpoint's ``backbone.max_points``),
+  a random subset seeded by (seed, pair name).
+
+``oneshot`` is the same network with zero reverse steps: the Lepard head's matrix gives the correspondences (the
+paper's "0*" row; DESIGN.md "the Lepard-style baseline").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+from nonrigid.config import build_dataclass
+from nonrigid.errors import InputError
+from nonrigid.io import pair_seed
+from nonrigid.types import Correspondences, PointCloudPair
+
+from .config import SamplerConfig
+from .model import DiffPCR, load_model, match_pair
+
+__all__ = ["SHIPPED_WEIGHTS", "MatcherOptions", "default_weights", "DiffPCRMatcher", "OneShotMatcher"]
+
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "diffpcr_small.pt"
+"""The weights file the package ships (once trained; see diffpcr/weights/README.md)."""
+
+
+@dataclass
+class MatcherOptions:
+    """Options of both plugins other than the sampler's (see the module docstring)."""
+
+    weights: Optional[str] = None
+    """Checkpoint path; None = the shipped weights."""
+    preset: Optional[str] = None
+    """Required preset of the checkpoint (None = any)."""
+    threshold: Optional[float] = None
+    """Keep matrix entries above this (None = the checkpoint's ``correspondence.threshold``, 0.2)."""
+    mutual: Optional[bool] = None
+    """Keep only mutual row/column maxima (None = the checkpoint's ``correspondence.mutual``, true)."""
+    max_points: Optional[int] = None
+    """Points per cloud fed to the network (None = the checkpoint's ``backbone.max_points``)."""
+
+
+def default_weights() -> Path:
+    """The shipped weights file; InputError when the package ships none yet."""
+    if SHIPPED_WEIGHTS.is_file():
+        return SHIPPED_WEIGHTS
+    raise InputError("matcher.weights", "no Diff-PCR weights are shipped yet; train some with `nonrigid train` "
+                                        "and pass matcher.weights=PATH/TO/last.pt")
+
+
+class DiffPCRMatcher:
+    """Diff-PCR correspondences: backbone → DDIM reverse sampling of the matching matrix → mutual matches."""
+
+    produces_matches = True
+    name = "diffpcr"
+    _sampler_options = True
+
+    def __init__(self, options: dict, *, device: torch.device, seed: int) -> None:
+        options = dict(options or {})
+        sampler_keys = {f.name for f in dataclasses.fields(SamplerConfig)} if self._sampler_options else set()
+        own_keys = {f.name for f in dataclasses.fields(MatcherOptions)}
+        unknown = sorted(set(options) - sampler_keys - own_keys)
+        if unknown:
+            raise InputError("--set", f"unknown option(s) for matcher {self.name!r}: {', '.join(unknown)}; known: "
+                                      f"{', '.join(sorted(sampler_keys | own_keys))}")
+        self.options = build_dataclass(MatcherOptions, {k: v for k, v in options.items() if k in own_keys},
+                                       "matcher")
+        self.device = torch.device(device)
+        self.seed = int(seed)
+        weights = Path(self.options.weights) if self.options.weights else default_weights()
+        self.model: DiffPCR = load_model(weights, self.device, preset=self.options.preset)
+        self.weights = weights
+        base = dataclasses.asdict(self.model.cfg.sampler)
+        base.update({k: v for k, v in options.items() if k in sampler_keys})
+        self.sampler: SamplerConfig = build_dataclass(SamplerConfig, base, "matcher")
+        self._check_sampler()
+        cc = self.model.cfg.correspondence
+        self.threshold = cc.threshold if self.options.threshold is None else float(self.options.threshold)
+        self.mutual = cc.mutual if self.options.mutual is None else bool(self.options.mutual)
+        self.max_points = (self.model.cfg.backbone.max_points if self.options.max_points is None
+                           else int(self.options.max_points))
+        if self.max_points < 1:
+            raise InputError("matcher.max_points", f"must be >= 1, got {self.max_points}")
+        # The sampler's compat flag changes what ``DiffPCR.sample`` returns; keep the model's config in step.
+        self.model.cfg.sampler = self.sampler
+
+    def _check_sampler(self) -> None:
+        s = self.sampler
+        if s.init not in ("gaussian", "backbone"):
+            raise InputError("matcher.init", f"must be 'gaussian' or 'backbone', got {s.init!r}")
+        if not 0.0 <= s.eta <= 1.0:
+            raise InputError("matcher.eta", f"must lie in [0, 1], got {s.eta}")
+        limit = self.model.cfg.diffusion.num_steps - 1
+        start = limit if s.start_step is None else int(s.start_step)
+        if not 0 < start <= limit:
+            raise InputError("matcher.start_step", f"must lie in [1, {limit}], got {s.start_step}")
+        if not 1 <= int(s.steps) <= start:
+            raise InputError("matcher.steps", f"must lie in [1, {start}] (use matcher 'oneshot' for 0), got {s.steps}")
+
+    def _steps(self) -> int:
+        return int(self.sampler.steps)
+
+    def match(self, pair: PointCloudPair) -> Correspondences:
+        """Correspondences between ``pair.src`` and ``pair.tgt`` (indices into them; points = superpoints).
+
+        Deterministic for (seed, pair name): the point subset, E^T and the σz terms come from that seed.
+        """
+        seed = pair_seed(pair.name, self.seed)
+        corr = match_pair(self.model, pair, steps=self._steps(), eta=self.sampler.eta, init=self.sampler.init,
+                          start_step=self.sampler.start_step, threshold=self.threshold, mutual=self.mutual,
+                          max_points=self.max_points, seed=seed, matcher=self.name)
+        corr.meta["weights"] = str(self.weights)
+        return corr
+
+
+class OneShotMatcher(DiffPCRMatcher):
+    """The same network with zero reverse steps: mutual matches of the Lepard head's matrix (the baseline)."""
+
+    name = "oneshot"
+    _sampler_options = False
+
+    def _check_sampler(self) -> None:
+        pass  # no sampling
+
+    def _steps(self) -> int:
+        return 0

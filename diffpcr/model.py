@@ -1,0 +1,518 @@
+"""The Diff-PCR network: KPConv backbone → coarse nodes and features C → Lepard head → denoiser g_θ; its training
+objective, DDIM sampling, correspondence extraction and checkpoints.
+
+- ``DiffPCR.training_step`` (paper "Framework Training", Algorithm 2): E⁰ = ``gt.coarse_gt_matrix`` (mutual nearest
+  neighbours of the GT-warped source nodes and the target nodes within ``loss.gt_match_radius``);
+  L_M + L_W on the Lepard head's matrix and rigid fit; t ~ U{0..T−1} per sample (diffpcr.md §12 #12);
+  E^t = q_sample(E⁰, t) without gradient; Ê_0 = g_θ(E^t, t, C) (already Sinkhorn-projected);
+  L_simple = focal(Ê_0, E⁰); L = w_M L_M + w_W L_W + w_S L_simple (``losses.total_loss``).
+- ``DiffPCR.sample`` (Algorithm 3): DDIM with S steps (20) and η (0) from E^T = Gaussian noise or the Lepard matrix
+  (``init = "backbone"``, §12 #3). S = 0 returns the Lepard matrix itself: that is the ``oneshot`` matcher.
+  The denoiser's input transform is the identity in training and sampling alike (§12 #2; the module is built
+  that way, ``Denoiser.project_input``), so nothing here switches it.
+- ``extract_correspondences`` (§11): mutual nearest neighbours of the final matrix above a threshold (0.2).
+- Checkpoints hold tensors and plain Python values only (``torch.load(weights_only=True)`` reads them) and the
+  config as ``config.to_dict``; the neighbour limits K_l travel inside it and are never recomputed at test time.
+"""
+
+from __future__ import annotations
+
+import numbers
+import os
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import numpy as np
+import torch
+from torch import nn
+
+from nonrigid.errors import InputError
+from nonrigid.ops.knn import knn
+from nonrigid.types import Correspondences, PointCloudPair
+
+from .backbone import KPFCNBackbone
+from .config import DiffPCRConfig, from_dict, to_dict
+from .data import TrainBatch
+from .denoiser import Denoiser
+from .diffusion import CosineSchedule, ddim_sample, q_sample, sample_timesteps
+from .gt import coarse_gt_flow, gt_warp, mutual_nn_matrix
+from .lepard import InitialMatch, LepardHead
+from .losses import focal_loss, lepard_loss, mutual_matches, total_loss
+from .preprocess import KPBatch, build_batch, cap_indices
+from .types import CoarseFeatures
+
+__all__ = [
+    "DiffPCR",
+    "SampleResult",
+    "extract_correspondences",
+    "prepare_clouds",
+    "match_pair",
+    "needs_find_unused_parameters",
+    "CHECKPOINT_FORMAT",
+    "Checkpoint",
+    "checkpoint_payload",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_model",
+    "architecture_differences",
+]
+
+CHECKPOINT_FORMAT = "diffpcr-checkpoint"
+CHECKPOINT_VERSION = 1
+# Config sections (and backbone fields) that define the network and its input; a checkpoint whose values differ
+# from the model's here cannot be loaded into it. neighbour_limits / max_points are preprocessing caps that travel
+# with the checkpoint, so they are not compared.
+_ARCH_SECTIONS = ("backbone", "transformer", "denoiser", "diffusion")
+_NOT_ARCH = {("backbone", "neighbour_limits"), ("backbone", "max_points")}
+
+
+class SampleResult(NamedTuple):
+    """Output of ``DiffPCR.sample``.
+
+    matrix: (B, N, M) the final matching matrix in [0, 1], 0 at padding: the last Ê_0 (paper), the Lepard matrix
+        when steps = 0, sigmoid(E_final) with ``sampler.compat_official`` (diffpcr.md §12 #5).
+    initial: the Lepard head's output when it was computed (steps = 0 or init = "backbone"), else None.
+    trajectory: the Ê_0 of every reverse step in order, when asked for (steps = 0: the Lepard matrix), else None.
+    steps: S, the number of denoiser calls.
+    """
+
+    matrix: torch.Tensor
+    initial: Optional[InitialMatch]
+    trajectory: Optional[tuple]
+    steps: int
+
+
+def needs_find_unused_parameters(cfg: DiffPCRConfig) -> bool:
+    """Whether some parameter gets no gradient from ``training_step`` (DDP must then search for unused ones).
+
+    - ``compat_official`` matching heads use W_P on both sides, so their W_Q exists but is unused (§12 #8);
+    - ``loss.positioning_weight == 0`` leaves the positioning heads unsupervised (their fit only moves a
+      gradient-free positional encoding);
+    - a zero ``loss.matching_weight`` still back-propagates through the warping loss, a zero
+      ``loss.simple_weight`` leaves the denoiser without gradient.
+    """
+    return bool(cfg.transformer.compat_official or cfg.denoiser.compat_official
+                or cfg.loss.positioning_weight == 0 or cfg.loss.simple_weight == 0
+                or cfg.loss.matching_weight == 0 and cfg.loss.warp_weight == 0)
+
+
+class DiffPCR(nn.Module):
+    """Backbone + Lepard head + denoiser (``cfg``: a ``DiffPCRConfig``; see the module docstring).
+
+    ``forward(batch: TrainBatch, generator=None) -> dict`` is ``training_step`` (so that DistributedDataParallel,
+    which hooks ``forward``, wraps the training objective).
+    """
+
+    def __init__(self, cfg: DiffPCRConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = KPFCNBackbone(cfg.backbone)
+        self.lepard = LepardHead(cfg.transformer)
+        self.denoiser = Denoiser(cfg.denoiser)
+        self.schedule = CosineSchedule.from_config(cfg.diffusion)
+
+    # ------------------------------------------------------------------------------------------------ helpers
+    @property
+    def device(self) -> torch.device:
+        return self.backbone.coarse_out.weight.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.backbone.coarse_out.weight.dtype
+
+    def encode(self, batch: KPBatch) -> CoarseFeatures:
+        """Coarse nodes P̂, Q̂ and features F (padded): the fixed condition C of g_θ."""
+        return self.backbone(batch)
+
+    def build_batch(self, src_list: list, tgt_list: list) -> KPBatch:
+        """``preprocess.build_batch`` of (N_i, 3) clouds in the model's dtype, on the model's device."""
+        kp = build_batch([s.detach().to("cpu", self.dtype) for s in src_list],
+                         [t.detach().to("cpu", self.dtype) for t in tgt_list], self.cfg.backbone)
+        return kp.to(self.device)
+
+    def gt_targets(self, coarse: CoarseFeatures, batch: TrainBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(E⁰ (B, N, M) in {0, 1}, GT warp R(c + f) + t of the source nodes (B, N, 3)), no gradient.
+
+        E⁰ = mutual nearest neighbours of the warped source nodes and the target nodes within
+        ``loss.gt_match_radius`` (diffpcr.md §9; ``gt.coarse_gt_matrix`` split in two so that L_W can reuse the
+        warp).
+        """
+        lc = self.cfg.loss
+        with torch.no_grad():
+            flow = coarse_gt_flow(coarse.src_points, coarse.src_mask, batch.dense_src, batch.s2t_flow,
+                                  k=lc.gt_flow_k, min_dist=lc.gt_flow_min_dist)
+            warped = gt_warp(coarse.src_points, flow, batch.rot, batch.trans)
+            e0 = mutual_nn_matrix(warped, coarse.tgt_points, coarse.src_mask, coarse.tgt_mask, lc.gt_match_radius)
+        return e0, warped
+
+    # ------------------------------------------------------------------------------------------------ training
+    def forward(self, batch: TrainBatch, generator: Optional[torch.Generator] = None) -> dict:
+        return self.training_step(batch, generator)
+
+    def training_step(self, batch: TrainBatch, generator: Optional[torch.Generator] = None) -> dict:
+        """The training objective of one batch (no optimiser step).
+
+        Args:
+            batch: a ``data.TrainBatch`` on the model's device.
+            generator: draws t and ε (on the model's device); None = the global RNG.
+
+        Returns:
+            {"loss": L, "matching": L_M, "warping": L_W, "simple": L_simple, "recall": coarse recall of the Lepard
+            matrix, "num_gt": number of E⁰ matches} as 0-dim tensors; only "loss" carries a gradient.
+        """
+        if not isinstance(batch, TrainBatch):
+            raise ValueError(f"training_step expects a diffpcr.data.TrainBatch, got {type(batch).__name__}")
+        cfg = self.cfg
+        coarse = self.encode(batch.kp)
+        e0, warped = self.gt_targets(coarse, batch)
+        initial = self.lepard(coarse)
+
+        b = e0.shape[0]
+        device = e0.device
+        t = sample_timesteps(b, self.schedule, cfg.diffusion.t_per_sample, generator, device)
+        with torch.no_grad():
+            noise = torch.randn(e0.shape, generator=generator, dtype=e0.dtype,
+                                device=generator.device if generator is not None else device).to(device)
+            e_t = q_sample(e0, t, noise, self.schedule)  # Algorithm 2 line 4, no gradient (diffpcr.md §9)
+        out = self.denoiser(e_t, t, coarse)
+
+        lc = cfg.loss
+        lepard = lepard_loss(initial, e0, coarse.src_points, warped, coarse.src_mask, coarse.tgt_mask, lc)
+        simple = focal_loss(out.e0_hat, e0, coarse.src_mask, coarse.tgt_mask, lc.focal_alpha, lc.focal_gamma,
+                            lc.focal_eps, lc.focal_balanced)
+        loss = total_loss(lepard.matching, lepard.warping, simple, lc)
+        return {
+            "loss": loss,
+            "matching": lepard.matching.detach(),
+            "warping": lepard.warping.detach(),
+            "simple": simple.detach(),
+            "recall": lepard.recall.detach(),
+            "num_gt": e0.sum().detach(),
+        }
+
+    # ------------------------------------------------------------------------------------------------ sampling
+    def sample(
+        self,
+        coarse: CoarseFeatures,
+        steps: Optional[int] = None,
+        eta: Optional[float] = None,
+        init: Optional[str] = None,
+        generator: Optional[torch.Generator] = None,
+        return_trajectory: bool = False,
+        start_step: Optional[int] = None,
+    ) -> SampleResult:
+        """Reverse DDIM sampling of the matching matrix (paper Algorithm 3).
+
+        Args:
+            coarse: the condition C (``encode``'s output).
+            steps: S ≥ 0 denoiser calls (None = ``sampler.steps``, 20); 0 = the Lepard matrix (``oneshot``).
+            eta: η ∈ [0, 1] (None = ``sampler.eta``, 0: deterministic).
+            init: "gaussian" (E^T ~ N(0, I)) or "backbone" (E^T = the Lepard matrix) (None = ``sampler.init``).
+            generator: for E^T and the σz terms; must live on the model's device. None = the global RNG.
+            return_trajectory: keep every Ê_0.
+            start_step: τ_0 (None = ``sampler.start_step``, None = T − 1).
+
+        Returns:
+            SampleResult (see its fields).
+        """
+        sc = self.cfg.sampler
+        steps = sc.steps if steps is None else int(steps)
+        eta = sc.eta if eta is None else float(eta)
+        init = sc.init if init is None else str(init)
+        start_step = sc.start_step if start_step is None else start_step
+        if steps < 0:
+            raise ValueError(f"sample needs steps >= 0, got {steps}")
+        if init not in ("gaussian", "backbone"):
+            raise ValueError(f"sample: init must be 'gaussian' or 'backbone', got {init!r}")
+        if not 0.0 <= eta <= 1.0:
+            raise ValueError(f"sample: eta must lie in [0, 1], got {eta}")
+        valid = coarse.src_mask[:, :, None] & coarse.tgt_mask[:, None, :]  # (B, N, M)
+        initial = self.lepard(coarse) if steps == 0 or init == "backbone" else None
+        if steps == 0:
+            traj = (initial.matrix,) if return_trajectory else None
+            return SampleResult(initial.matrix, initial, traj, 0)
+
+        feats = coarse.src_feats
+        shape = valid.shape
+        if init == "gaussian":
+            e_init = torch.randn(shape, generator=generator, dtype=feats.dtype,
+                                 device=generator.device if generator is not None else feats.device).to(feats.device)
+        else:
+            e_init = initial.matrix
+
+        def denoise(e_t, t):
+            return self.denoiser(e_t, t, coarse).e0_hat
+
+        result = ddim_sample(denoise, e_init, steps, eta, self.schedule, generator, start_step=start_step,
+                             return_trajectory=return_trajectory, noise_at_last=sc.compat_official)
+        if sc.compat_official:  # the shipped code returns sigmoid(E_final) (diffpcr.md §12 #5)
+            matrix = torch.sigmoid(result.state)
+        else:
+            matrix = result.e0_hat
+        matrix = torch.where(valid, matrix, torch.zeros_like(matrix))
+        return SampleResult(matrix, initial, result.trajectory, steps)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# correspondences and the single-pair path used by the matcher plugins and validation
+
+
+def extract_correspondences(
+    matrix: torch.Tensor,
+    src_nodes: torch.Tensor,
+    tgt_nodes: torch.Tensor,
+    src_cloud: torch.Tensor,
+    tgt_cloud: torch.Tensor,
+    threshold: float = 0.2,
+    mutual: bool = True,
+    meta: Optional[dict] = None,
+) -> Correspondences:
+    """Coarse correspondences of one pair from its final matrix (diffpcr.md §11).
+
+    Keeps (i, j) with matrix[i, j] > threshold that is (if ``mutual``) both the row and the column maximum.
+
+    Args:
+        matrix: (N, M) final matrix in [0, 1] of the pair's valid nodes (no padding).
+        src_nodes: (N, 3) source superpoints P̂; tgt_nodes: (M, 3) target superpoints Q̂.
+        src_cloud: (P, 3) the pair's source points; tgt_cloud: (Q, 3) its target points (indices refer to these).
+        threshold, mutual: the selection rule; meta: provenance stored in the result.
+
+    Returns:
+        Correspondences on ``src_cloud``'s device and dtype: src_points / tgt_points = P̂[i], Q̂[j] (the NDP
+        landmarks), src_idx / tgt_idx = the input point nearest to each of them, confidence = matrix[i, j]
+        (clamped to [0, 1]); rows ordered by (i, j).
+    """
+    n, m = src_nodes.shape[0], tgt_nodes.shape[0]
+    if matrix.shape != (n, m) or src_nodes.shape != (n, 3) or tgt_nodes.shape != (m, 3):
+        raise ValueError(f"extract_correspondences expects matrix (N, M) with nodes (N, 3), (M, 3); got "
+                         f"{tuple(matrix.shape)}, {tuple(src_nodes.shape)}, {tuple(tgt_nodes.shape)}")
+    for name, cloud in (("src_cloud", src_cloud), ("tgt_cloud", tgt_cloud)):
+        if cloud.ndim != 2 or cloud.shape[1] != 3 or cloud.shape[0] == 0:
+            raise ValueError(f"extract_correspondences expects a non-empty {name} (P, 3), got {tuple(cloud.shape)}")
+    keep = mutual_matches(matrix[None], threshold, mutual)[0]  # (N, M) bool
+    i, j = keep.nonzero(as_tuple=True)
+    like = src_cloud
+    src_points = src_nodes[i].to(device=like.device, dtype=like.dtype)
+    tgt_points = tgt_nodes[j].to(device=like.device, dtype=like.dtype)
+    conf = matrix[i, j].clamp(0.0, 1.0).to(device=like.device, dtype=like.dtype)
+    src_idx = knn(src_points, src_cloud, k=1).idx[:, 0] if len(i) else i.new_zeros(0).to(like.device)
+    tgt_idx = knn(tgt_points, tgt_cloud.to(like), k=1).idx[:, 0] if len(i) else i.new_zeros(0).to(like.device)
+    return Correspondences(src_idx=src_idx.to(like.device), tgt_idx=tgt_idx.to(like.device), src_points=src_points,
+                           tgt_points=tgt_points, confidence=conf, meta=dict(meta or {}))
+
+
+def prepare_clouds(pair: PointCloudPair, max_points: int, generator: Optional[torch.Generator] = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pair's clouds capped at ``max_points`` each (``preprocess.cap_indices``, seeded): ((N', 3), (M', 3))."""
+    src_keep = cap_indices(pair.src.shape[0], int(max_points), generator)
+    tgt_keep = cap_indices(pair.tgt.shape[0], int(max_points), generator)
+    return pair.src[src_keep.to(pair.src.device)], pair.tgt[tgt_keep.to(pair.tgt.device)]
+
+
+def match_pair(
+    model: DiffPCR,
+    pair: PointCloudPair,
+    *,
+    steps: Optional[int] = None,
+    eta: Optional[float] = None,
+    init: Optional[str] = None,
+    start_step: Optional[int] = None,
+    threshold: Optional[float] = None,
+    mutual: Optional[bool] = None,
+    max_points: Optional[int] = None,
+    seed: int = 0,
+    matcher: str = "diffpcr",
+) -> Correspondences:
+    """Correspondences of one pair: cap the clouds, build the batch, encode, sample, extract (no gradient).
+
+    Arguments left None come from ``model.cfg`` (sampler, correspondence, backbone.max_points). ``seed`` fixes the
+    subsampling (a CPU generator) and E^T / σz (a generator on the model's device): same seed, same output.
+    """
+    cfg = model.cfg
+    threshold = cfg.correspondence.threshold if threshold is None else float(threshold)
+    mutual = cfg.correspondence.mutual if mutual is None else bool(mutual)
+    max_points = cfg.backbone.max_points if max_points is None else int(max_points)
+    cpu_gen = torch.Generator().manual_seed(int(seed))
+    src, tgt = prepare_clouds(pair, max_points, cpu_gen)
+    dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            coarse = model.encode(model.build_batch([src], [tgt]))
+            result = model.sample(coarse, steps=steps, eta=eta, init=init, generator=dev_gen, start_step=start_step)
+    finally:
+        model.train(was_training)
+    n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
+    sc = cfg.sampler
+    used_steps = result.steps
+    meta = {
+        "matcher": matcher,
+        "steps": used_steps,
+        "eta": (sc.eta if eta is None else float(eta)) if used_steps else None,
+        "init": (sc.init if init is None else str(init)) if used_steps else None,
+        "threshold": threshold,
+        "mutual": mutual,
+        "num_superpoints": {"src": n, "tgt": m},
+        "preset": cfg.preset,
+    }
+    return extract_correspondences(result.matrix[0, :n, :m], coarse.src_points[0, :n], coarse.tgt_points[0, :m],
+                                   pair.src, pair.tgt, threshold, mutual, meta)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoints
+
+
+class Checkpoint(NamedTuple):
+    """A loaded checkpoint: config (DiffPCRConfig, neighbour limits included), model_state (state dict),
+    payload (the whole dict: optimizer, scheduler, epoch, step, rng, ...), path."""
+
+    config: DiffPCRConfig
+    model_state: dict
+    payload: dict
+    path: Path
+
+
+def _cpu_state(state, where: str = "checkpoint") -> object:
+    """A (nested) state of CPU tensors and builtin values only, so that ``torch.load(weights_only=True)`` reads
+    it back (str/number subclasses such as ``torch.__version__`` or numpy scalars become builtins).
+
+    Raises TypeError naming the entry for anything else (found at save time, not at load time)."""
+    if isinstance(state, torch.Tensor):
+        return state.detach().cpu()
+    if isinstance(state, dict):
+        return {(k if isinstance(k, (int, str)) else str(k)): _cpu_state(v, f"{where}.{k}") for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        items = [_cpu_state(v, f"{where}[{i}]") for i, v in enumerate(state)]
+        return items if isinstance(state, list) else tuple(items)
+    if state is None or type(state) in (bool, int, float, str):
+        return state
+    if isinstance(state, str):
+        return str(state)
+    if isinstance(state, (bool, np.bool_)):
+        return bool(state)
+    if isinstance(state, numbers.Integral):
+        return int(state)
+    if isinstance(state, numbers.Real):
+        return float(state)
+    raise TypeError(f"{where}: {type(state).__name__} cannot be stored in a weights-only checkpoint")
+
+
+def checkpoint_payload(model: DiffPCR, **extra) -> dict:
+    """The dict ``save_checkpoint`` writes: format, version, config (to_dict), neighbour_limits, model state (CPU
+    tensors), plus ``extra`` (optimizer/scheduler state dicts, epoch, step, rng, ...: tensors and plain values)."""
+    cfg = model.cfg
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": to_dict(cfg),
+        "neighbour_limits": None if cfg.backbone.neighbour_limits is None else list(cfg.backbone.neighbour_limits),
+        "model": _cpu_state(model.state_dict()),
+        "torch_version": str(torch.__version__),
+    }
+    payload.update({k: _cpu_state(v, k) for k, v in extra.items()})
+    return payload
+
+
+def save_checkpoint(path: str | os.PathLike, model: DiffPCR, **extra) -> Path:
+    """Write ``checkpoint_payload(model, **extra)`` atomically (``nonrigid.fsutil.atomic_path``)."""
+    from nonrigid.fsutil import atomic_path
+
+    path = Path(path)
+    payload = checkpoint_payload(model, **extra)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def architecture_differences(a: DiffPCRConfig, b: DiffPCRConfig) -> list[str]:
+    """"section.field: a_value != b_value" for every network-defining field where ``a`` and ``b`` differ."""
+    da, db = to_dict(a), to_dict(b)
+    out = []
+    for section in _ARCH_SECTIONS:
+        for key in sorted(set(da[section]) | set(db[section])):
+            if (section, key) in _NOT_ARCH:
+                continue
+            va, vb = da[section].get(key), db[section].get(key)
+            if va != vb:
+                out.append(f"{section}.{key}: {va!r} != {vb!r}")
+    return out
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    map_location: str | torch.device = "cpu",
+    *,
+    preset: Optional[str] = None,
+    model: Optional[DiffPCR] = None,
+) -> Checkpoint:
+    """Read a checkpoint written by ``save_checkpoint`` (``torch.load(weights_only=True)``).
+
+    Args:
+        path: the .pt file; map_location: where tensors land ("cpu", "cuda", a torch.device).
+        preset: when given, the checkpoint's preset must be this one.
+        model: when given, the checkpoint's network-defining config must equal ``model.cfg``
+            (``architecture_differences``) and its state dict must load into it (the model is left unchanged).
+
+    Raises:
+        InputError(path, ...): the file is missing, unreadable, not a Diff-PCR checkpoint, its config is invalid,
+        its preset differs from ``preset``, or it does not match ``model``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint file not found")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # unpickling, zip and I/O errors all mean: not a checkpoint we can read
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        # torch's weights-only refusal puts the reason on an "...error: ..." line after its advice
+        first = next((ln for ln in lines if "error:" in ln.lower()), lines[0] if lines else type(exc).__name__)
+        raise InputError(path, f"not a readable checkpoint ({first})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, f"not a Diff-PCR checkpoint (no format {CHECKPOINT_FORMAT!r}; write one with "
+                               "`nonrigid train`)")
+    if int(payload.get("version", -1)) > CHECKPOINT_VERSION:
+        raise InputError(path, f"checkpoint version {payload.get('version')} is newer than this code "
+                               f"({CHECKPOINT_VERSION})")
+    if not isinstance(payload.get("config"), dict) or not isinstance(payload.get("model"), dict):
+        raise InputError(path, "checkpoint has no config or no model state")
+    try:
+        cfg = from_dict(payload["config"])
+    except InputError as exc:
+        raise InputError(path, f"checkpoint config is invalid ({exc.message})") from None
+    if preset is not None and cfg.preset != preset:
+        raise InputError(path, f"checkpoint was trained with preset {cfg.preset!r}, but preset {preset!r} was "
+                               "requested")
+    if model is not None:
+        diffs = architecture_differences(cfg, model.cfg)
+        if diffs:
+            shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
+            raise InputError(path, f"checkpoint config does not match the model (checkpoint != model: {shown})")
+        own = model.state_dict()
+        missing = sorted(set(own) - set(payload["model"]))
+        unexpected = sorted(set(payload["model"]) - set(own))
+        wrong = sorted(k for k in set(own) & set(payload["model"]) if own[k].shape != payload["model"][k].shape)
+        if missing or unexpected or wrong:
+            raise InputError(path, f"checkpoint weights do not fit the model (missing {missing[:3]}, unexpected "
+                                   f"{unexpected[:3]}, wrong shape {wrong[:3]})")
+    return Checkpoint(cfg, payload["model"], payload, path)
+
+
+def load_model(
+    path: str | os.PathLike,
+    map_location: str | torch.device = "cpu",
+    *,
+    preset: Optional[str] = None,
+) -> DiffPCR:
+    """A ``DiffPCR`` built from a checkpoint's config and weights, on ``map_location``, in eval mode.
+
+    Raises InputError as :func:`load_checkpoint`, also when the weights do not fit the network of the config.
+    """
+    ckpt = load_checkpoint(path, "cpu", preset=preset)
+    model = DiffPCR(ckpt.config)
+    try:
+        model.load_state_dict(ckpt.model_state, strict=True)
+    except RuntimeError as exc:
+        raise InputError(path, f"checkpoint weights do not fit its config ({str(exc).splitlines()[0]})") from None
+    return model.to(map_location).eval()
