@@ -17,9 +17,15 @@ __all__ = ["parse_value", "apply_overrides", "build_dataclass", "load_yaml", "du
 def parse_value(text: str) -> Any:
     """A ``--set`` value: YAML scalars and lists (``3``, ``0.1``, ``true``, ``[1, 2]``), else the string."""
     try:
-        return yaml.safe_load(text)
+        value = yaml.safe_load(text)
     except yaml.YAMLError:
         return text
+    if isinstance(value, str):  # YAML 1.1 reads "1e-4" (no dot) as a string; users mean a number
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
 
 
 def apply_overrides(config: dict, overrides: Iterable[str]) -> dict:

@@ -19,6 +19,7 @@ def test_overrides_are_typed_and_dotted():
     cfg = apply_overrides({"a": {}}, ["a.b=3", "a.c=0.5", "a.d=true", "e=[1, 2]", "f=hello"])
     assert cfg == {"a": {"b": 3, "c": 0.5, "d": True}, "e": [1, 2], "f": "hello"}
     assert parse_value("null") is None
+    assert parse_value("1e-4") == 1e-4 and parse_value("inf") == float("inf") and parse_value("abc") == "abc"
     with pytest.raises(InputError, match="key=value"):
         apply_overrides({}, ["novalue"])
 
