@@ -143,6 +143,9 @@ PRESETS: dict[str, dict] = {
     # the reference's 1e-4 stops every level once the RMS residual is below 1 cm (0.1 mm for the
     # L1 chamfer it was written for); 1e-6 is an RMS of 1 mm.
     "lndp": {"loss": "landmark", "levels": 10, "w_cd": 0.0, "trunc_cd": 0.25, "stop_loss": 1e-6},
+    # The reference with consecutive-stall patience (not the reference): the mid levels run until
+    # they really stall instead of stopping on stalls scattered through their first iterations.
+    "reference_consecutive": {"loss": "chamfer", "levels": 9, "patience_reset": True},
     # Landmarks plus a truncated chamfer term: fills regions without landmarks (partial overlap)
     # and tolerates a learned matcher's outliers through the Geman-McClure penalty.
     "mixed": {
@@ -155,5 +158,5 @@ PRESETS: dict[str, dict] = {
 
 
 def preset(name: str, **overrides) -> NDPConfig:
-    """The config of preset ``name`` ("reference", "lndp", "mixed") with optional field overrides."""
+    """The config of preset ``name`` (a key of :data:`PRESETS`) with optional field overrides."""
     return NDPConfig.from_options({"preset": name, **overrides})

@@ -58,10 +58,10 @@ def _row_argmin(sq: torch.Tensor, block: int) -> torch.Tensor:
     n, m = sq.shape
     if m <= 2 * block or m % block:
         return sq.argmin(dim=1)
-    blocks = sq.view(n, m // block, block)
-    best_block = blocks.amin(dim=2).argmin(dim=1)  # (N,)
-    rows = torch.arange(n, device=sq.device)
-    inside = blocks[rows, best_block].argmin(dim=1)  # (N,)
+    num_blocks = m // block
+    best_block = sq.view(n, num_blocks, block).amin(dim=2).argmin(dim=1)  # (N,)
+    flat = torch.arange(n, device=sq.device) * num_blocks + best_block
+    inside = sq.view(n * num_blocks, block).index_select(0, flat).argmin(dim=1)  # (N,)
     return best_block * block + inside
 
 
@@ -72,7 +72,8 @@ class ChamferTarget:
     times; the augmented, padded form of y is built once here. NN search uses
     ‖x − y‖² = [x, 1, ‖x‖²]·[−2y, ‖y‖², 1] (one matrix product, as ``torch.cdist`` does for
     large inputs) on coordinates centred by y's mean; the returned distances are then recomputed
-    exactly on the NN pairs.
+    exactly on the NN pairs. The (N, M') distance matrices are written into buffers kept between
+    calls: a fresh 16 MB tensor per call costs more in page faults than the product itself.
     """
 
     def __init__(self, y: torch.Tensor, block: int = 64) -> None:
@@ -83,16 +84,26 @@ class ChamferTarget:
         yd = y.detach()
         self._shift = yd.mean(0)
         yc = yd - self._shift
-        self._ya = _pad_rows(_augment_points(yc), self.block)  # (M', 5)
+        self._ya_t = _pad_rows(_augment_points(yc), self.block).T.contiguous()  # (5, M')
         self._yq = _augment_query(yc)  # (M, 5)
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def _buffer(self, name: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != (rows, cols) or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self._buffers[name] = torch.empty(rows, cols, dtype=like.dtype, device=like.device)
+        return buf
 
     def nearest(self, x: torch.Tensor) -> NearestNeighbours:
         """Exact NN indices both ways between x: (N, 3) and y (no gradient is built)."""
         with torch.no_grad():
             xc = x.detach() - self._shift
-            x_to_y = _row_argmin(_augment_query(xc) @ self._ya.T, self.block)  # (N, M') sq dists
-            xa = _pad_rows(_augment_points(xc), self.block)
-            y_to_x = _row_argmin(self._yq @ xa.T, self.block)  # (M, N') sq dists
+            xq = _augment_query(xc)  # (N, 5)
+            sq_xy = torch.mm(xq, self._ya_t, out=self._buffer("xy", xq.shape[0], self._ya_t.shape[1], xq))
+            x_to_y = _row_argmin(sq_xy, self.block)  # (N,) over (N, M') squared distances
+            xa_t = _pad_rows(_augment_points(xc), self.block).T.contiguous()  # (5, N')
+            sq_yx = torch.mm(self._yq, xa_t, out=self._buffer("yx", self._yq.shape[0], xa_t.shape[1], xq))
+            y_to_x = _row_argmin(sq_yx, self.block)  # (M,) over (M, N') squared distances
         return NearestNeighbours(x_to_y, y_to_x)
 
     def __call__(self, x: torch.Tensor, trunc_sq: Optional[float] = None, eps: float = 1e-12) -> torch.Tensor:

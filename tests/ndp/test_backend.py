@@ -53,6 +53,7 @@ def test_presets_and_yaml_mirrors():
     assert (lndp.levels, lndp.loss, lndp.w_cd, lndp.trunc_cd, lndp.landmark_loss) == (10, "landmark", 0.0, 0.25, "l2")
     assert (ref.stop_loss, lndp.stop_loss, ref.patience_reset) == (1e-4, 1e-6, False)
     assert mixed.loss == "mixed" and mixed.w_cd > 0 and mixed.trunc_cd == 0.25
+    assert preset("reference_consecutive") == ref.replace(patience_reset=True)
     for name in ("reference", "lndp"):
         data = yaml.safe_load((REPO / "configs" / "ndp" / f"{name}.yaml").read_text())
         assert set(data) == set(NDPConfig().to_dict()), f"{name}.yaml must list every field"
