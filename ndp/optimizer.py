@@ -12,12 +12,12 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import torch
 
 from .config import NDPConfig
-from .losses import ChamferTarget, landmark_loss, landmark_penalty
+from .losses import ChamferTarget, landmark_loss
 from .pyramid import NeuralDeformationPyramid
 
 __all__ = ["EarlyStopper", "DeformationResult", "NDPOptimizer", "resolve_loss_mode", "Callback"]

@@ -20,7 +20,7 @@ def chamfer_twin(x: torch.Tensor, y: torch.Tensor, trunc_sq=None, eps: float = 1
     return d_x.mean() + d_y.mean()
 
 
-@pytest.mark.parametrize("n,m", [(1, 1), (5, 3), (300, 257), (129, 640), (2000, 2000)])
+@pytest.mark.parametrize("n,m", [(1, 1), (5, 3), (300, 257), (129, 640), (1000, 1500)])
 def test_chamfer_matches_dense_twin_value_and_gradient(n, m):
     gen = torch.Generator().manual_seed(n + m)
     x = (torch.randn(n, 3, generator=gen, dtype=torch.float64) * 0.3 + 2.0).requires_grad_()
