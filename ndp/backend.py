@@ -21,11 +21,22 @@ from .pyramid import NeuralDeformationPyramid
 __all__ = ["NDPBackend"]
 
 
+DEFAULT_CHAMFER_PRESET = "reference_consecutive"
+DEFAULT_LANDMARK_PRESET = "lndp"
+
+
+def _default_preset(has_correspondences: bool) -> str:
+    return DEFAULT_LANDMARK_PRESET if has_correspondences else DEFAULT_CHAMFER_PRESET
+
+
 class NDPBackend:
     """Back-end ``ndp``: ``fit(pair, correspondences | None) -> NeuralDeformationPyramid``.
 
     Options are :class:`NDPConfig` fields plus an optional ``"preset"``. Without a preset the
-    back-end picks ``reference`` (chamfer NDP) when it gets no correspondences and ``lndp``
+    back-end picks ``reference_consecutive`` (chamfer NDP with the stall counter reset after
+    progress: on the cactus pair median EPE 10.9 mm over seeds 0-2 against 16.9 mm for the exact
+    reference rule, docs/NDP.md; ``--set backend.preset=reference`` gives the reference's
+    cumulative counter) when it gets no correspondences and ``lndp``
     (landmark loss) when it gets a ``Correspondences`` object, even an empty one (then the
     optimiser falls back to chamfer with a warning and records it). ``loss: auto`` resolves to
     chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
@@ -40,7 +51,7 @@ class NDPBackend:
         if "preset" in self.options:
             self._config(has_correspondences=False)
         else:
-            for name in ("reference", "lndp"):
+            for name in (DEFAULT_CHAMFER_PRESET, DEFAULT_LANDMARK_PRESET):
                 NDPConfig.from_options(self._with_seed({**self.options, "preset": name}))
 
     def _with_seed(self, options: dict) -> dict:
@@ -49,7 +60,7 @@ class NDPBackend:
 
     def _config(self, has_correspondences: bool) -> NDPConfig:
         options = dict(self.options)
-        options.setdefault("preset", "lndp" if has_correspondences else "reference")
+        options.setdefault("preset", _default_preset(has_correspondences))
         return NDPConfig.from_options(self._with_seed(options))
 
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
@@ -72,7 +83,7 @@ class NDPBackend:
         diagnostics = dict(result.diagnostics)
         diagnostics.update(
             backend="ndp",
-            preset=self.options.get("preset", "lndp" if correspondences is not None else "reference"),
+            preset=self.options.get("preset", _default_preset(correspondences is not None)),
             config=cfg.to_dict(),
             converged=result.converged,
             seconds=time.perf_counter() - t0,

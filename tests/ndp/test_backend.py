@@ -85,7 +85,7 @@ def test_default_preset_depends_on_correspondences():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         no_corr = backend.fit(pair, None)
-    assert no_corr.diagnostics["preset"] == "reference" and no_corr.num_levels == 9
+    assert no_corr.diagnostics["preset"] == "reference_consecutive" and no_corr.num_levels == 9
     assert no_corr.diagnostics["loss_mode"] == "chamfer" and no_corr.diagnostics["fallback"] is None
     with_corr = backend.fit(pair, oracle_correspondences(pair.src, gt, torch.arange(50)))
     assert with_corr.diagnostics["preset"] == "lndp" and with_corr.num_levels == 10
