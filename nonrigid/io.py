@@ -168,6 +168,16 @@ def pair_seed(name: str, seed: int = 0) -> int:
     return int.from_bytes(digest[:4], "little")
 
 
+def _open_npz(path: Path):
+    """(the open NpzFile, its set of keys); InputError when the file is missing, empty or not an .npz."""
+    _check_file(path)
+    try:
+        data = np.load(path, allow_pickle=False)
+        return data, set(data.keys())
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise InputError(path, f"not a valid .npz file ({exc})") from None
+
+
 def _npz_array(path: Path, data, key: str) -> np.ndarray:
     if key not in data:
         raise InputError(path, f"missing required key {key!r} (has: {', '.join(sorted(data.keys()))})")
@@ -184,12 +194,7 @@ def load_4dmatch_npz(
     are remapped to the kept points and ``metric_index`` likewise.
     """
     path = Path(path)
-    _check_file(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-        keys = list(data.keys())
-    except (zipfile.BadZipFile, ValueError, OSError) as exc:
-        raise InputError(path, f"not a valid .npz file ({exc})") from None
+    data, keys = _open_npz(path)
     with data:
         arrays = {k: _npz_array(path, data, k) for k in FOURDMATCH_REQUIRED}
         corr = np.asarray(data["correspondences"]).reshape(-1, 2).astype(np.int64) if "correspondences" in keys else None
@@ -323,12 +328,7 @@ def read_lepard_matches(path: str | os.PathLike, like: torch.Tensor | None = Non
     in ``meta['ir_mask']`` when present.
     """
     path = Path(path)
-    _check_file(path)
-    try:
-        data = np.load(path, allow_pickle=False)
-        keys = set(data.keys())
-    except (zipfile.BadZipFile, ValueError, OSError) as exc:
-        raise InputError(path, f"not a valid .npz file ({exc})") from None
+    data, keys = _open_npz(path)
     with data:
         for key in ("src_pcd", "tgt_pcd", "match"):
             if key not in keys:
