@@ -31,6 +31,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from .errors import InputError
+from .export import _numpy  # one tensor/array -> numpy conversion for the package
 from .fsutil import atomic_path
 
 __all__ = ["render_preview", "plot_histogram", "check_offscreen_rendering", "DEFAULT_ERROR_RANGE_MM"]
@@ -57,12 +58,6 @@ print(win.GetClassName())
 """
 
 _probe_cache: dict[str, tuple[bool, str]] = {}
-
-
-def _numpy(x: Any, dtype=None) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=dtype)
 
 
 def _points(label: str, x: Any) -> np.ndarray:
