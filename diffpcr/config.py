@@ -254,6 +254,9 @@ class TrainConfig:
     """Skip an optimiser step when any gradient is NaN or Inf (official)."""
     augment_rotation_prob: float = 0.5
     """Probability of a random rotation of the source or the target during training."""
+    augment_rotation_deg: float = 180.0
+    """Largest Euler angle of that rotation, in degrees: angles uniform in [−a, a]³ (180 = any rotation, as
+    Lepard's [0, 2π)³; the small preset uses 20, so that its short CPU schedule is spent on the non-rigid part)."""
     augment_noise: float = 0.002
     """Uniform point noise amplitude a, (u − 0.5)·a, in metres."""
     seed: int = 0
@@ -387,8 +390,10 @@ def presets() -> dict[str, DiffPCRConfig]:
         denoiser=DenoiserConfig(feature_dim=d, n_heads=4, n_layers=4, rotary_voxel=0.08),
         loss=LossConfig(gt_match_radius=0.048),
         # Adam converges in far fewer steps than SGD(0.015, 0.93) on a CPU budget of a few hours.
-        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.97, epochs=20,
-                          grad_clip_norm=10.0),
+        # Rotations bounded to ±20° per Euler angle (the synthetic camera rig already varies the view): with
+        # Lepard's full-range rotations the first few hundred CPU steps learned nothing (docs/DIFFPCR.md).
+        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.7, epochs=3,
+                          grad_clip_norm=10.0, augment_rotation_deg=20.0),
         preset="small",
     )
     return {"paper": paper, "small": small}

@@ -6,7 +6,7 @@ folder is ``DIR/train``, ``DIR/val``, ``DIR/test``; a folder without split sub-f
 ``nonrigid.io.load_4dmatch_npz`` (relation R·(s + s2t_flow) + t ≈ t_pc; the flow is subsampled with the points).
 
 Augmentation (diffpcr.md §1, Lepard's 4DMatch loader), in float64:
-- with probability ``TrainConfig.augment_rotation_prob`` a rotation A = Euler zyx, angles uniform in [0, 2π)³, is
+- with probability ``TrainConfig.augment_rotation_prob`` a rotation A = Euler zyx, angles uniform in ±``augment_rotation_deg`` (180 = Lepard's [0, 2π)³), is
   applied to the source or to the target (a fair coin picks which). Source: s' = A s, the deformed source
   A(s + f) stays consistent, R' = R Aᵀ. Target: t_pc' = A t_pc, R' = A R, t' = A t. The official loader always
   rotates one of the two (probability 1); here the field is the probability that a rotation happens at all, so a
@@ -121,11 +121,16 @@ class TrainBatch:
         )
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """(3, 3) float64 rotation from Euler angles (z, y, x) drawn uniformly in [0, 2π)³ (Lepard's augmentation)."""
+def random_rotation(rng: np.random.Generator, max_deg: float = 180.0) -> np.ndarray:
+    """(3, 3) float64 rotation from Euler angles (z, y, x) drawn uniformly in [−max_deg, max_deg]³ degrees.
+
+    ``max_deg`` = 180 is Lepard's augmentation (uniform in [0, 2π)³, the same distribution shifted by 2π).
+    """
     from scipy.spatial.transform import Rotation
 
-    return Rotation.from_euler("zyx", rng.random(3) * 2.0 * math.pi).as_matrix()
+    if not 0.0 <= float(max_deg) <= 180.0:
+        raise ValueError(f"random_rotation needs 0 <= max_deg <= 180, got {max_deg}")
+    return Rotation.from_euler("zyx", (rng.random(3) * 2.0 - 1.0) * math.radians(float(max_deg))).as_matrix()
 
 
 def augment_pair(
@@ -137,12 +142,14 @@ def augment_pair(
     rng: np.random.Generator,
     rotation_prob: float,
     noise: float,
+    rotation_deg: float = 180.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Random rotation of the source or the target and uniform point noise (module docstring).
 
     Args:
         src: (N, 3), tgt: (M, 3), s2t_flow: (N, 3), rot: (3, 3), trans: (3,) float64 arrays.
-        rng: the sample's generator; rotation_prob: probability of a rotation; noise: amplitude a (metres).
+        rng: the sample's generator; rotation_prob: probability of a rotation; noise: amplitude a (metres);
+        rotation_deg: largest Euler angle of the rotation (``random_rotation``).
 
     Returns:
         (src, tgt, s2t_flow, rot, trans) new arrays with R'·(src' + s2t_flow') + t' = A·(old target position)
@@ -154,7 +161,7 @@ def augment_pair(
     deformed = src + s2t_flow
     rot, trans = rot.copy(), trans.reshape(3).copy()
     if rng.random() < rotation_prob:
-        a = random_rotation(rng)
+        a = random_rotation(rng, rotation_deg)
         if rng.random() < 0.5:  # a fair coin: rotate the source ...
             src, deformed = src @ a.T, deformed @ a.T
             rot = rot @ a.T
@@ -211,7 +218,8 @@ class FourDMatchPairs(torch.utils.data.Dataset):
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, int(index)])
             t = self.cfg.train
-            arrays = augment_pair(*arrays, rng=rng, rotation_prob=t.augment_rotation_prob, noise=t.augment_noise)
+            arrays = augment_pair(*arrays, rng=rng, rotation_prob=t.augment_rotation_prob, noise=t.augment_noise,
+                                  rotation_deg=t.augment_rotation_deg)
         src, tgt, flow, rot, trans = (torch.from_numpy(np.ascontiguousarray(x)).float() for x in arrays)
         return PairSample(src=src, tgt=tgt, s2t_flow=flow, rot=rot, trans=trans.reshape(3), name=pair.name)
 

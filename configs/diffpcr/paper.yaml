@@ -103,6 +103,7 @@ train:
   grad_clip_norm: null
   skip_nonfinite_grad: true
   augment_rotation_prob: 0.5
+  augment_rotation_deg: 180.0
   augment_noise: 0.002
   seed: 0
 preset: paper

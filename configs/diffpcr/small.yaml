@@ -95,12 +95,13 @@ train:
   - 0.9
   - 0.999
   weight_decay: 0.0
-  lr_decay: 0.97
+  lr_decay: 0.7
   batch_size: 2
-  epochs: 20
+  epochs: 3
   grad_clip_norm: 10.0
   skip_nonfinite_grad: true
   augment_rotation_prob: 0.5
+  augment_rotation_deg: 20.0
   augment_noise: 0.002
   seed: 0
 preset: small
