@@ -18,6 +18,7 @@ import warnings
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
+import numpy as np
 import torch
 
 from .config import build_dataclass
@@ -58,6 +59,13 @@ class CPDConfig:
     fitting (and back after), so that ``beta`` means the same on any scene size and the target keeps its
     position relative to the source (centring each cloud on its own centroid would hide a translation
     from the deformation). False: fit in metres (then ``beta`` and ``tolerance`` are in metres)."""
+    prealign: str = "rigid"
+    """"rigid": first fit pycpd's rigid CPD (rotation, translation and pycpd's scale factor) and run the
+    non-rigid fit from the aligned source, as the CPD paper does for large motions. The non-rigid model
+    has no rigid part, so without it a view change of a few tens of centimetres (every 4DMatch pair)
+    leaves CPD in a poor local optimum. "none": the non-rigid fit alone."""
+    rigid_iterations: int = 50
+    """EM iterations of the rigid pre-alignment at most."""
 
 
 def _check_points(points: torch.Tensor, label: str = "points") -> None:
@@ -104,10 +112,12 @@ def cpd_normalisation(src: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class CPDDeformation(Deformation):
-    """x' = denormalise(x̂ + G(x̂, Y) W), x̂ = (x - centre) / scale: a fitted CPD motion field.
+    """x' = denormalise(r + G(r, Y) W), r = n A + b, n = (x - centre) / scale: a fitted CPD motion field.
 
     Buffers (float64): ``basis`` Y (M, 3) the fitted, normalised source points; ``weights`` W (M, 3);
-    ``beta`` () the kernel width; ``centre`` (3,) and ``scale`` () the normalisation. Rebuilt empty from
+    ``beta`` () the kernel width; ``centre`` (3,) and ``scale`` () the normalisation; ``pre_rot`` A (3, 3)
+    = s·R and ``pre_trans`` b (3,) the rigid pre-alignment in normalised units (pycpd's row-vector
+    convention; identity and zero without pre-alignment). Rebuilt empty from
     ``init_kwargs`` (``num_basis``) and filled from the ``state_dict``, so loading needs no refit.
     """
 
@@ -122,11 +132,15 @@ class CPDDeformation(Deformation):
         self.register_buffer("beta", torch.ones((), dtype=torch.float64))
         self.register_buffer("centre", torch.zeros(3, dtype=torch.float64))
         self.register_buffer("scale", torch.ones((), dtype=torch.float64))
+        self.register_buffer("pre_rot", torch.eye(3, dtype=torch.float64))
+        self.register_buffer("pre_trans", torch.zeros(3, dtype=torch.float64))
 
     @classmethod
     def from_fit(cls, basis: torch.Tensor, weights: torch.Tensor, beta: float, centre: torch.Tensor,
-                 scale: torch.Tensor) -> "CPDDeformation":
-        """basis: (M, 3), weights: (M, 3) in normalised units; centre: (3,), scale: () the normalisation."""
+                 scale: torch.Tensor, pre_rot: Optional[torch.Tensor] = None,
+                 pre_trans: Optional[torch.Tensor] = None) -> "CPDDeformation":
+        """basis: (M, 3) (pre-aligned), weights: (M, 3) in normalised units; centre: (3,), scale: () the
+        normalisation; pre_rot: (3, 3) A = s·R, pre_trans: (3,) b of the pre-alignment (None: identity)."""
         if basis.shape != weights.shape or basis.ndim != 2 or basis.shape[1] != 3:
             raise ValueError(f"basis and weights must both be (M, 3), got {tuple(basis.shape)}, {tuple(weights.shape)}")
         if tuple(centre.reshape(-1).shape) != (3,) or scale.numel() != 1:
@@ -138,6 +152,10 @@ class CPDDeformation(Deformation):
         out.beta = torch.tensor(float(beta), dtype=torch.float64, device=dev)
         out.centre = centre.detach().reshape(3).to(dev, torch.float64).clone()
         out.scale = scale.detach().reshape(()).to(dev, torch.float64).clone()
+        if pre_rot is not None:
+            out.pre_rot = pre_rot.detach().reshape(3, 3).to(dev, torch.float64).clone()
+        if pre_trans is not None:
+            out.pre_trans = pre_trans.detach().reshape(3).to(dev, torch.float64).clone()
         return out
 
     def init_kwargs(self) -> dict:
@@ -162,7 +180,8 @@ class CPDDeformation(Deformation):
         cdt = _compute_dtype(points.device)
         centre, scale = self.centre.to(points.device, cdt), self.scale.to(points.device, cdt)
         normalised = (points.to(cdt) - centre) / scale
-        moved = normalised + self.displacement_normalised(normalised)
+        aligned = normalised @ self.pre_rot.to(points.device, cdt) + self.pre_trans.to(points.device, cdt)
+        moved = aligned + self.displacement_normalised(aligned)
         return (moved * scale + centre).to(points.dtype)
 
 
@@ -184,12 +203,12 @@ class CPDFit(NamedTuple):
     converged: bool
 
 
-def _import_pycpd():
+def _import_pycpd(rigid: bool = False):
     try:
-        from pycpd import DeformableRegistration
+        from pycpd import DeformableRegistration, RigidRegistration
     except ImportError:
         raise InputError("backend.cpd", "needs the pycpd package: pip install pycpd") from None
-    return DeformableRegistration
+    return RigidRegistration if rigid else DeformableRegistration
 
 
 def register_cpd(src: torch.Tensor, tgt: torch.Tensor, cfg: CPDConfig,
@@ -218,14 +237,25 @@ def register_cpd(src: torch.Tensor, tgt: torch.Tensor, cfg: CPDConfig,
         centre, scale = torch.zeros(3, dtype=torch.float64), torch.ones((), dtype=torch.float64)
     basis = (src64 - centre) / scale
     target = (tgt64 - centre) / scale
+    pre_rot, pre_trans, rigid_iterations = None, None, 0
+    if cfg.prealign == "rigid":
+        rigid = _import_pycpd(rigid=True)(X=target.numpy(), Y=basis.numpy(), w=float(cfg.w),
+                                           max_iterations=int(cfg.rigid_iterations), tolerance=float(cfg.tolerance))
+        aligned, (scale_factor, rot, trans) = rigid.register()
+        pre_rot = float(scale_factor) * torch.from_numpy(np.asarray(rot, dtype=np.float64))
+        pre_trans = torch.from_numpy(np.asarray(trans, dtype=np.float64).reshape(3))
+        basis = torch.from_numpy(np.ascontiguousarray(aligned, dtype=np.float64))
+        rigid_iterations = int(rigid.iteration)
     reg = DeformableRegistration(X=target.numpy(), Y=basis.numpy(), alpha=float(cfg.lam), beta=float(cfg.beta),
                                  w=float(cfg.w), max_iterations=int(cfg.max_iterations),
                                  tolerance=float(cfg.tolerance))
     transformed, (_, weights) = reg.register()
-    deformation = CPDDeformation.from_fit(basis.to(device), torch.from_numpy(weights), cfg.beta, centre, scale)
+    deformation = CPDDeformation.from_fit(basis.to(device), torch.from_numpy(weights), cfg.beta, centre, scale,
+                                          pre_rot, pre_trans)
     sigma2 = float(reg.sigma2)
     converged = bool(reg.diff <= cfg.tolerance)
-    deformation.diagnostics = {"iterations": int(reg.iteration), "sigma2": sigma2, "converged": converged}
+    deformation.diagnostics = {"iterations": int(reg.iteration), "sigma2": sigma2, "converged": converged,
+                               "prealign": cfg.prealign, "rigid_iterations": rigid_iterations}
     return CPDFit(deformation, torch.from_numpy(transformed).clone(), int(reg.iteration), sigma2, converged)
 
 
@@ -237,6 +267,8 @@ def _validate(cfg: CPDConfig) -> None:
         ("max_iterations", cfg.max_iterations >= 1, "must be >= 1"),
         ("tolerance", cfg.tolerance >= 0 and math.isfinite(cfg.tolerance), "must be >= 0"),
         ("samples", cfg.samples >= 1, "must be >= 1"),
+        ("prealign", cfg.prealign in ("rigid", "none"), "must be 'rigid' or 'none'"),
+        ("rigid_iterations", cfg.rigid_iterations >= 1, "must be >= 1"),
     )
     for name, ok, why in checks:
         if not ok:

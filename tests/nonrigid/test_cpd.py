@@ -44,7 +44,7 @@ def test_warp_of_basis_matches_pycpd_twin():
     tgt = _bar(140, 3)
     tgt[:, 2] += 0.2 * tgt[:, 0] ** 2
     tgt += torch.tensor([0.05, 0.0, -0.03], dtype=tgt.dtype)
-    cfg = CPDConfig(max_iterations=30)
+    cfg = CPDConfig(max_iterations=30, prealign="none")
     fit = register_cpd(src, tgt, cfg)
 
     centre = src.mean(0)
@@ -88,6 +88,41 @@ def test_smooth_bend_is_recovered():
     before = float((src - moved).norm(dim=1).mean())
     after = float((deformation.warp(src) - moved).norm(dim=1).mean())
     assert after < 0.3 * before, f"mean error {after:.4f} after vs {before:.4f} before"
+
+
+
+def test_rigid_prealignment_recovers_a_large_view_change():
+    """A bent bar seen after a 60° turn and a shift of one bar length: the non-rigid model alone (no rigid
+    part) cannot follow it; rigid CPD first, then non-rigid CPD, can. The composed warp of the basis is
+    pycpd's rigid-then-deformable result by hand (the twin)."""
+    from scipy.spatial.transform import Rotation
+
+    src = _bar(400, 11)
+    bent = src.clone()
+    bent[:, 2] += 0.3 * src[:, 0] ** 2
+    rot = torch.from_numpy(Rotation.from_euler("z", 60, degrees=True).as_matrix())
+    moved = bent @ rot.T + torch.tensor([1.0, 0.5, 0.0], dtype=src.dtype)
+    tgt = moved[torch.randperm(400, generator=torch.Generator().manual_seed(1))]
+    before = float((src - moved).norm(dim=1).mean())
+    errors = {}
+    for mode in ("rigid", "none"):
+        deformation = CPDBackend({"prealign": mode}, device=torch.device("cpu"), seed=0).fit(PointCloudPair(src, tgt))
+        errors[mode] = float((deformation.warp(src) - moved).norm(dim=1).mean())
+        assert deformation.diagnostics["prealign"] == mode
+    assert errors["rigid"] < 0.1 * before, errors
+    assert errors["rigid"] < 0.5 * errors["none"], errors
+
+    cfg = CPDConfig(max_iterations=20)
+    fit = register_cpd(src, tgt, cfg)
+    centre, scale = cpd_normalisation(src)
+    rigid = pycpd.RigidRegistration(X=((tgt - centre) / scale).numpy(), Y=((src - centre) / scale).numpy(), w=cfg.w,
+                                    max_iterations=cfg.rigid_iterations, tolerance=cfg.tolerance)
+    aligned, _ = rigid.register()
+    reg = pycpd.DeformableRegistration(X=((tgt - centre) / scale).numpy(), Y=aligned, alpha=cfg.lam, beta=cfg.beta,
+                                       w=cfg.w, max_iterations=cfg.max_iterations, tolerance=cfg.tolerance)
+    twin, _ = reg.register()
+    rel, row = _max_rel(fit.deformation.warp(src), torch.from_numpy(twin) * scale + centre)
+    assert rel < 1e-6, f"rigid+deformable warp vs the pycpd twin: relative error {rel:.3g} at point {row}"
 
 
 def _fish(testdata):
