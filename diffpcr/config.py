@@ -392,7 +392,7 @@ def presets() -> dict[str, DiffPCRConfig]:
         # Adam converges in far fewer steps than SGD(0.015, 0.93) on a CPU budget of a few hours.
         # Rotations bounded to ±20° per Euler angle (the synthetic camera rig already varies the view): with
         # Lepard's full-range rotations the first few hundred CPU steps learned nothing (docs/DIFFPCR.md).
-        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.7, epochs=3,
+        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.7, epochs=4,
                           grad_clip_norm=10.0, augment_rotation_deg=20.0),
         preset="small",
     )

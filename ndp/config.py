@@ -147,9 +147,11 @@ PRESETS: dict[str, dict] = {
     # they really stall instead of stopping on stalls scattered through their first iterations.
     "reference_consecutive": {"loss": "chamfer", "levels": 9, "patience_reset": True},
     # Landmarks plus a truncated chamfer term: fills regions without landmarks (partial overlap)
-    # and tolerates a learned matcher's outliers through the Geman-McClure penalty.
+    # and tolerates a learned matcher's outliers through the Geman-McClure penalty. w_cd 0.1 was chosen
+    # on the synthetic VALIDATION pairs with the shipped Diff-PCR matches (docs/NDP.md): EPE 0.078 m
+    # against 0.092 m for 0.01 and 0.099 m for lndp.
     "mixed": {
-        "loss": "mixed", "levels": 10, "w_cd": 0.01, "trunc_cd": 0.25, "stop_loss": 1e-6,
+        "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.05, "landmark_scale_adaptive": 3.0,
         "use_confidence": True,
     },

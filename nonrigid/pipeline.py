@@ -53,7 +53,9 @@ __all__ = [
 ]
 
 DEFAULT_CONFIG: dict = {
-    "matcher": {"name": "none"},
+    # Diff-PCR with the shipped weights (diffpcr/weights/diffpcr_small.pt) feeding NDP; ``--matcher none`` gives
+    # chamfer-only NDP without any learned component.
+    "matcher": {"name": "diffpcr"},
     "backend": {"name": "ndp"},
     "seed": 0,
     "device": "cpu",

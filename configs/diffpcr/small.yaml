@@ -97,7 +97,7 @@ train:
   weight_decay: 0.0
   lr_decay: 0.7
   batch_size: 2
-  epochs: 3
+  epochs: 4
   grad_clip_norm: 10.0
   skip_nonfinite_grad: true
   augment_rotation_prob: 0.5

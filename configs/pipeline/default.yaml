@@ -1,7 +1,7 @@
 # The pipeline defaults (mirrors nonrigid.pipeline.DEFAULT_CONFIG; a test keeps them equal).
 # Use with --config configs/pipeline/default.yaml and override with --set key=value.
 matcher:
-  name: none
+  name: diffpcr   # the shipped weights; `none` = chamfer-only NDP
 backend:
   name: ndp
 seed: 0

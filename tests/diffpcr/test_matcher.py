@@ -101,10 +101,21 @@ def test_oneshot_has_no_sampler_options_and_bad_weights_are_input_errors(weights
         build_matcher("diffpcr", {"weights": str(weights), "preset": "paper"})
 
 
-@pytest.mark.skipif(SHIPPED_WEIGHTS.is_file(), reason="weights are shipped")
-def test_no_shipped_weights_asks_for_matcher_weights():
+def test_no_shipped_weights_asks_for_matcher_weights(monkeypatch, tmp_path):
+    import diffpcr.matcher as matcher_module
+
+    monkeypatch.setattr(matcher_module, "SHIPPED_WEIGHTS", tmp_path / "absent.pt")
     with pytest.raises(InputError, match="matcher.weights"):
         build_matcher("diffpcr", {})
+
+
+def test_shipped_weights_load_and_match():
+    """The package ships weights (diffpcr/weights/diffpcr_small.pt): the default matcher builds from them."""
+    if not SHIPPED_WEIGHTS.is_file():
+        pytest.skip("no shipped weights in this checkout")
+    matcher = build_matcher("diffpcr", {})
+    assert matcher.weights == SHIPPED_WEIGHTS and matcher.model.cfg.preset == "small"
+    assert SHIPPED_WEIGHTS.stat().st_size < 20e6
 
 
 def test_run_command_end_to_end_with_the_diffpcr_matcher(weights, pair_path, tmp_path):

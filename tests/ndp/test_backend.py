@@ -88,8 +88,8 @@ def test_default_preset_depends_on_correspondences():
     assert no_corr.diagnostics["preset"] == "reference_consecutive" and no_corr.num_levels == 9
     assert no_corr.diagnostics["loss_mode"] == "chamfer" and no_corr.diagnostics["fallback"] is None
     with_corr = backend.fit(pair, oracle_correspondences(pair.src, gt, torch.arange(50)))
-    assert with_corr.diagnostics["preset"] == "lndp" and with_corr.num_levels == 10
-    assert with_corr.diagnostics["loss_mode"] == "landmark" and with_corr.diagnostics["num_landmarks"] == 50
+    assert with_corr.diagnostics["preset"] == "mixed" and with_corr.num_levels == 10
+    assert with_corr.diagnostics["loss_mode"] == "mixed" and with_corr.diagnostics["num_landmarks"] == 50
 
 
 def test_empty_correspondences_fall_back_to_chamfer_and_record_it():
