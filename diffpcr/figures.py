@@ -25,7 +25,7 @@ from nonrigid.metrics import coarse_gt_target, inlier_ratio
 from nonrigid.types import PointCloudPair
 from nonrigid.viz import _IMAGE_FORMATS, _image_path, _numpy, _point_size, _view, check_offscreen_rendering
 
-from .model import DiffPCR, extract_correspondences, prepare_clouds
+from .model import DiffPCR, encode_pair, extract_correspondences, inference
 
 __all__ = ["plot_metric_vs_steps", "render_sampling_steps", "INLIER_COLOR", "OUTLIER_COLOR", "CLOUD_COLOR"]
 
@@ -217,22 +217,14 @@ def render_sampling_steps(
 
     cfg = model.cfg
     threshold, mutual = cfg.correspondence.threshold, cfg.correspondence.mutual
-    # Same generators, drawn in the same order, as match_pair: the step-0 and step-S panels are its matches.
-    cpu_gen = torch.Generator().manual_seed(int(seed))
-    src, tgt = prepare_clouds(pair, cfg.backbone.max_points, cpu_gen)
-    dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            coarse = model.encode(model.build_batch([src], [tgt]))
-            lepard = model.lepard(coarse).matrix  # (1, N, M)
-            trajectory = ()
-            if any(k > 0 for k in shown):
-                trajectory = model.sample(coarse, steps=steps, init=init, generator=dev_gen,
-                                          return_trajectory=True).trajectory
-    finally:
-        model.train(was_training)
+    # encode_pair is match_pair's first half: the step-0 and step-S panels are its matches.
+    coarse, dev_gen = encode_pair(model, pair, cfg.backbone.max_points, seed)
+    with inference(model):
+        lepard = model.lepard(coarse).matrix  # (1, N, M)
+        trajectory = ()
+        if any(k > 0 for k in shown):
+            trajectory = model.sample(coarse, steps=steps, init=init, generator=dev_gen,
+                                      return_trajectory=True).trajectory
 
     n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
     src_nodes, tgt_nodes = coarse.src_points[0, :n], coarse.tgt_points[0, :m]

@@ -17,6 +17,7 @@ objective, DDIM sampling, correspondence extraction and checkpoints.
 
 from __future__ import annotations
 
+import contextlib
 import numbers
 import os
 from pathlib import Path
@@ -46,6 +47,8 @@ __all__ = [
     "SampleResult",
     "extract_correspondences",
     "prepare_clouds",
+    "inference",
+    "encode_pair",
     "match_pair",
     "needs_find_unused_parameters",
     "CHECKPOINT_FORMAT",
@@ -309,6 +312,31 @@ def prepare_clouds(pair: PointCloudPair, max_points: int, generator: Optional[to
     return pair.src[src_keep.to(pair.src.device)], pair.tgt[tgt_keep.to(pair.tgt.device)]
 
 
+@contextlib.contextmanager
+def inference(model: DiffPCR):
+    """Eval mode and no gradient inside the block; the model's training flag is restored afterwards."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            yield model
+    finally:
+        model.train(was_training)
+
+
+def encode_pair(model: DiffPCR, pair: PointCloudPair, max_points: int, seed: int
+                ) -> tuple[CoarseFeatures, torch.Generator]:
+    """The clouds capped at ``max_points`` (a CPU generator seeded with ``seed``), encoded without gradient, and
+    the generator on the model's device (seeded with ``seed``) that ``match_pair`` then samples with:
+    (coarse features, device generator). Every single-pair path uses it, so their matches agree."""
+    cpu_gen = torch.Generator().manual_seed(int(seed))
+    src, tgt = prepare_clouds(pair, int(max_points), cpu_gen)
+    dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
+    with inference(model):
+        coarse = model.encode(model.build_batch([src], [tgt]))
+    return coarse, dev_gen
+
+
 def match_pair(
     model: DiffPCR,
     pair: PointCloudPair,
@@ -332,17 +360,9 @@ def match_pair(
     threshold = cfg.correspondence.threshold if threshold is None else float(threshold)
     mutual = cfg.correspondence.mutual if mutual is None else bool(mutual)
     max_points = cfg.backbone.max_points if max_points is None else int(max_points)
-    cpu_gen = torch.Generator().manual_seed(int(seed))
-    src, tgt = prepare_clouds(pair, max_points, cpu_gen)
-    dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
-    was_training = model.training
-    model.eval()
-    try:
-        with torch.no_grad():
-            coarse = model.encode(model.build_batch([src], [tgt]))
-            result = model.sample(coarse, steps=steps, eta=eta, init=init, generator=dev_gen, start_step=start_step)
-    finally:
-        model.train(was_training)
+    coarse, dev_gen = encode_pair(model, pair, max_points, seed)
+    with inference(model):
+        result = model.sample(coarse, steps=steps, eta=eta, init=init, generator=dev_gen, start_step=start_step)
     n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
     sc = cfg.sampler
     used_steps = result.steps
