@@ -78,6 +78,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="repeats per measurement (median reported)")
     p.add_argument("--testdata", default=None, help="folder of the real test data (default ../shared/testdata)")
     p.add_argument("--only", action="append", default=[], help="run only these benchmarks (ndp, ...)")
+    p.add_argument("--results", action="store_true",
+                   help="write the results page (RESULTS.md, results.json, plots) instead of bench.json")
+    g = p.add_argument_group("results page (--results; the nonrigid.reports plugin 'results')")
+    g.add_argument("--weights", default=None, help="Diff-PCR checkpoint (default: the shipped weights)")
+    g.add_argument("--ablation-weights", default=None,
+                   help="checkpoint trained with denoiser.use_timestep=false (the timestep-conditioning row)")
+    g.add_argument("--data-4dmatch", default=None, help="4DMatch-format folder; its test split is used")
+    g.add_argument("--data-4dlomatch", default=None, help="4DLoMatch-format folder; its test split is used")
+    g.add_argument("--pairs", type=int, default=12, help="first N pairs after 4DMatch-F filtering (sorted)")
+    g.add_argument("--steps-list", default="1,2,3,10,20,50,100", help="reverse-step counts of the matcher table")
+    g.add_argument("--cactus-pairs", type=int, default=6, help="cactus pose pairs rendered as partial views")
+    g.add_argument("--cactus-extent", type=float, default=1.5, help="largest side of the rescaled cactus (metres)")
+    g.add_argument("--sections", default=None,
+                   help="comma list of 4dmatch,4dlomatch,cactus,moose to (re)measure; others are kept from "
+                        "OUT/results.json")
+    g.add_argument("--cache", default=None,
+                   help="folder of rendered inputs and finished rows, reused by reruns (default out/results_cache)")
     p.set_defaults(func=cmd_bench)
 
     from .synth.cli import register as register_synth
@@ -243,11 +260,28 @@ def cmd_warp(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
+    if args.results:
+        return _run_report("results", args)
     config = _config(args)
     results = run_bench(config, out=Path(args.out or "."), repeats=args.repeats, testdata=args.testdata,
                         only=args.only, quiet=args.quiet)
     _print(args, json.dumps(results, indent=2))
     return 0
+
+
+def _run_report(name: str, args) -> int:
+    """A report contributed by a plugin package (``nonrigid.reports`` entry point ``name``: ``fn(args) -> int``)."""
+    from importlib import metadata
+
+    found = [ep for ep in metadata.entry_points(group="nonrigid.reports") if ep.name == name]
+    if not found:
+        raise InputError(f"--{name}", f"no '{name}' report is installed (entry point group nonrigid.reports; "
+                                      "reinstall the package: pip install -e .)")
+    try:
+        report = found[0].load()
+    except ImportError as exc:
+        raise InputError(f"--{name}", f"the '{name}' report cannot be imported ({exc})") from None
+    return int(report(args) or 0)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,267 @@
+"""The results page (``nonrigid bench --results``): tables and raw rows on a tiny checkpoint and two synthetic
+pairs, the 4DMatch-F selection of the test split, a rerun from the cache that computes nothing, skip notes for
+missing data, the matcher rows against the matcher plugins, and the claims computed from the numbers."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+import torch
+
+from diffpcr.model import save_checkpoint
+from diffpcr.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, cactus_pose_pairs, check_claims, matcher_settings,
+                             render_page)
+from diffpcr.train import matcher_metrics
+from nonrigid.cli import main
+from nonrigid.errors import InputError
+from nonrigid.io import load_4dmatch_npz
+from nonrigid.registry import build_matcher
+from tests.diffpcr.test_model import tiny_config, tiny_model
+from tests.helpers import make_pair_npz
+
+# NDP shrunk to one level and two iterations: the page's plumbing is under test here, not NDP.
+TINY_NDP = ["--set", "backend.levels=1", "--set", "backend.max_iters=2"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def light_plugins():
+    """Keep the CPU cost small: one torch thread, a short CPD fit in the CPD row, and a stand-in for the pyvista
+    rendering of the sampling-steps figure (diffpcr.figures is tested on its own); the stand-in counts its calls."""
+    import diffpcr.figures as figures
+    import diffpcr.results as results_module
+
+    real_specs = results_module.pipeline_row_specs
+    calls = []
+
+    def short_cpd(*args, **kwargs):
+        specs = real_specs(*args, **kwargs)
+        return [dataclasses.replace(s, backend={**s.backend, "max_iterations": 5, "rigid_iterations": 5})
+                if s.backend["name"] == "cpd" else s for s in specs]
+
+    def fake_render(model, pair, out, *, steps=20, show=(0, 5, 10, 15, 20), seed=0, **kwargs):
+        calls.append(pair.name)
+        Path(out).write_bytes(b"png")
+        return {"steps": list(show), "IR": [0.0] * len(show), "num": [0] * len(show)}
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(results_module, "pipeline_row_specs", short_cpd)
+        mp.setattr(figures, "render_sampling_steps", fake_render)
+        yield calls
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results")
+    weights = save_checkpoint(root / "tiny.pt", tiny_model())
+    ablation = save_checkpoint(root / "tiny_no_t.pt", tiny_model(tiny_config(denoiser={"use_timestep": False})))
+    data = root / "s4dm"
+    # a near-rigid pair that sorts first (4DMatch-F must drop it), two deforming pairs, one more kept pair beyond
+    # --pairs 2, and a training pair that must never be used
+    make_pair_npz(data / "test" / "a_rigid" / "cam1_0000_cam2_0001.npz", n=400, seed=9, amplitude=0.0)
+    for i in range(3):
+        make_pair_npz(data / "test" / f"shape{i}" / f"cam1_{i:04d}_cam2_{i + 1:04d}.npz", n=400, seed=i)
+    make_pair_npz(data / "train" / "a_train" / "cam1_0000_cam2_0001.npz", n=400, seed=5)
+    return {"root": root, "weights": weights, "ablation": ablation, "data": data}
+
+
+def page_args(inputs, out: Path, cache: Path, *extra) -> list[str]:
+    root = inputs["root"]
+    return ["bench", "--results", "--weights", str(inputs["weights"]), "--ablation-weights", str(inputs["ablation"]),
+            "--data-4dmatch", str(inputs["data"]), "--data-4dlomatch", str(root / "missing"), "--pairs", "2",
+            "--steps-list", "1,2", "--cactus-pairs", "1", "--testdata", str(root / "no_testdata"), *TINY_NDP,
+            "--out", str(out), "--cache", str(cache), "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def page(inputs):
+    out, cache = inputs["root"] / "docs", inputs["root"] / "cache"
+    assert main(page_args(inputs, out, cache)) == 0
+    return {"out": out, "cache": cache, "results": json.loads((out / "results.json").read_text()),
+            "text": (out / "RESULTS.md").read_text()}
+
+
+def test_page_has_the_tables_the_commands_and_the_skip_notes(page, inputs):
+    text = page["text"]
+    for needle in ("# Results", "### Matcher", "### Pipeline", "| oneshot (0 steps) |", "| diffpcr S=1 |",
+                   "| diffpcr S=2 |", f"| diffpcr S={REFERENCE_STEPS}, backbone init |",
+                   f"| diffpcr S={REFERENCE_STEPS}, η=1 |", "no timestep conditioning", "| none + NDP (chamfer) |",
+                   "| gt + NDP (upper bound) |", "CPD", "EPE (m)", "IR (%)", "s / pair", "## Claims checked",
+                   "<!-- paper numbers: see README -->", "nonrigid bench --results", "sha256"):
+        assert needle in text, needle
+    # missing inputs: a note with the reason, not a crash
+    assert "Skipped: --data-4dlomatch" in text and "no such folder" in text
+    assert "Skipped: cactus meshes not found" in text and "Skipped: moose depth pair not found" in text
+    sections = page["results"]["sections"]
+    assert sections["4dlomatch"]["status"] == "skipped"
+    assert sections["cactus"]["status"] == "skipped" and sections["moose"]["status"] == "skipped"
+    # the command on the page regenerates it: same inputs, NDP overrides included
+    command = page["results"]["command"]
+    assert f"--data-4dmatch {inputs['data']}" in command and "--set backend.levels=1" in command
+    assert "--steps-list 1,2" in command and "--pairs 2" in command
+    assert sections["4dmatch"]["command"] in text
+
+
+def test_the_test_split_is_4dmatch_f_filtered_then_cut(page):
+    section = page["results"]["sections"]["4dmatch"]
+    assert section["status"] == "ok"
+    assert section["pairs"] == ["shape0/cam1_0000_cam2_0001.npz", "shape1/cam1_0001_cam2_0002.npz"]
+    info = section["selection"]
+    assert info["split"] == "test" and info["dropped"] == 1 and info["examined"] == 3 and info["available"] == 4
+
+
+def test_every_setting_has_a_row_per_pair_with_finite_metrics(page):
+    matcher = page["results"]["sections"]["4dmatch"]["matcher"]
+    keys = [s.key for s in matcher_settings([1, 2])]
+    assert matcher["order"] == keys
+    assert {r["setting"] for r in matcher["rows"]} == set(keys)
+    assert len(matcher["rows"]) == 2 * len(keys)
+    for key in keys:
+        summary = matcher["summary"][key]
+        assert summary["pairs"] == 2 and summary["failed"] == 0, (key, summary)
+        assert math.isfinite(summary["IR"]) and math.isfinite(summary["NFMR"]) and summary["seconds"] > 0
+    pipeline = page["results"]["sections"]["4dmatch"]["pipeline"]
+    for key in ("none+ndp", "oneshot+ndp", "diffpcr+ndp", "gt+ndp"):
+        summary = pipeline["summary"][key]
+        assert summary["pairs"] == 2, (key, summary)
+        for subset in (summary, summary["vis"], summary["occ"]):
+            assert all(math.isfinite(subset[k]) for k in ("EPE", "AccS", "AccR", "Outlier"))
+    assert pipeline["summary"]["none+ndp"]["IR"] is None  # no correspondences, no IR
+    assert pipeline["summary"]["gt+ndp"]["IR"] == pytest.approx(100.0)
+    cpd = pipeline["summary"]["cpd"]
+    assert cpd["pairs"] == 2 or "not available" in cpd.get("unavailable", "")
+
+
+def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
+    """Encoding once and sampling per setting must give the plugins' correspondences (same seed rule)."""
+    rows = page["results"]["sections"]["4dmatch"]["matcher"]["rows"]
+    name = "shape1/cam1_0001_cam2_0002.npz"
+    pair = load_4dmatch_npz(inputs["data"] / "test" / name, name=name)
+    for plugin, options, setting in (("oneshot", {}, "oneshot"), ("diffpcr", {"steps": 2}, "diffpcr_s2"),
+                                     ("diffpcr", {"steps": REFERENCE_STEPS, "eta": 1.0},
+                                      f"diffpcr_s{REFERENCE_STEPS}_eta1")):
+        corr = build_matcher(plugin, {"weights": str(inputs["weights"]), **options}, seed=0).match(pair)
+        expected = matcher_metrics(pair, corr)
+        row = next(r for r in rows if r["pair"] == name and r["setting"] == setting)
+        assert row["num_correspondences"] == expected["num_correspondences"], setting
+        assert row["IR"] == pytest.approx(expected["IR"], abs=1e-9) and row["NFMR"] == pytest.approx(expected["NFMR"])
+
+
+def test_rerun_with_the_same_cache_computes_nothing(page, inputs, monkeypatch, tmp_path, light_plugins):
+    import diffpcr.results as results_module
+    from nonrigid.pipeline import Pipeline
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a cached row was recomputed")
+
+    monkeypatch.setattr(results_module, "_encode", refuse)
+    monkeypatch.setattr(Pipeline, "run", refuse)
+    out = page["out"]  # the figure is reused only where its picture still is
+    renders = len(light_plugins)
+    assert main(page_args(inputs, out, page["cache"])) == 0
+    assert len(light_plugins) == renders
+    again = json.loads((out / "results.json").read_text())
+    assert again["cache"]["computed"] == 0 and again["cache"]["reused"] >= page["results"]["cache"]["computed"]
+    first, second = page["results"]["sections"]["4dmatch"], again["sections"]["4dmatch"]
+    assert first["matcher"]["summary"] == second["matcher"]["summary"]
+    assert first["pipeline"]["summary"] == second["pipeline"]["summary"]
+
+
+def test_sections_option_keeps_the_other_sections(page, inputs, monkeypatch, tmp_path):
+    out = tmp_path / "docs"
+    shutil.copytree(page["out"], out)
+    assert main(page_args(inputs, out, page["cache"], "--sections", "4dlomatch")) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["sections"]["4dmatch"] == page["results"]["sections"]["4dmatch"]
+    assert again["sections"]["4dlomatch"]["status"] == "skipped"
+    assert "--sections 4dlomatch" in again["sections"]["4dlomatch"]["command"]
+    assert again["command"] == page["results"]["command"]
+
+
+def test_figures_are_written_or_explained(page, light_plugins):
+    assert light_plugins[:1] == ["shape0/cam1_0000_cam2_0001.npz"]  # the first 4dmatch pair
+    figures = page["results"]["figures"]
+    for key, name in (("steps", "results_steps.png"), ("sampling_steps", "results_sampling_steps.png")):
+        fig = figures[key]
+        if fig["status"] == "ok":
+            assert (page["out"] / "img" / name).is_file()
+            assert f"]({fig['file']})" in page["text"]
+        else:
+            assert fig["reason"] and "skipped" in page["text"]
+    steps_rows = figures["steps"].get("rows") or []
+    if steps_rows:  # Gaussian start with oneshot at 0, and the backbone start, η = 0 both
+        assert sorted(r["steps"] for r in steps_rows if r["dataset"] == "4dmatch") == [0, 1, 2, REFERENCE_STEPS]
+        assert sorted(r["steps"] for r in steps_rows if r["dataset"] == "4dmatch, backbone init") == [1, 2, 20]
+
+
+def test_bad_usage_exits_2(inputs, tmp_path, capsys, monkeypatch):
+    base = ["bench", "--results", "--out", str(tmp_path / "o"), "--cache", str(tmp_path / "c"), "--quiet"]
+    assert main(base + ["--weights", str(tmp_path / "none.pt")]) == 2
+    assert "weights file not found" in capsys.readouterr().err
+    assert main(base + ["--weights", str(inputs["weights"]), "--sections", "4dmatch,mars"]) == 2
+    assert "unknown section" in capsys.readouterr().err
+    assert main(base + ["--weights", str(inputs["weights"]), "--set", "matcher.steps=3"]) == 2
+    assert main(base + ["--weights", str(inputs["weights"]), "--steps-list", "0,2"]) == 2
+    # without the plugin entry point: one clear line, exit 2
+    real = metadata.entry_points
+
+    def without_reports(**kwargs):
+        return [] if kwargs.get("group") == "nonrigid.reports" else real(**kwargs)
+
+    monkeypatch.setattr(metadata, "entry_points", without_reports)
+    capsys.readouterr()
+    assert main(base + ["--weights", str(inputs["weights"])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nonrigid.reports" in err[0]
+
+
+def test_cactus_pose_pairs_are_fixed_and_valid():
+    assert cactus_pose_pairs(1) == [(5, 13)]
+    pairs = cactus_pose_pairs(len(CACTUS_POSE_PAIRS))
+    assert len(set(pairs)) == len(pairs) and all(0 <= a < 19 and 0 <= b < 19 and a != b for a, b in pairs)
+    with pytest.raises(InputError):
+        cactus_pose_pairs(len(CACTUS_POSE_PAIRS) + 1)
+
+
+def _results_with(matcher: dict, pipeline: dict) -> dict:
+    settings = [{"key": k, "label": k, "steps": 0, "init": "gaussian", "eta": 0.0, "ablation": False} for k in matcher]
+    section = {"status": "ok", "title": "t", "command": "c", "selection": {}, "pairs": ["p"],
+               "matcher": {"settings": settings, "order": list(matcher), "rows": [],
+                           "summary": {k: {"IR": v[0], "NFMR": v[1], "pairs": 1} for k, v in matcher.items()}},
+               "pipeline": {"order": list(pipeline), "labels": {k: k for k in pipeline}, "rows": [],
+                            "summary": {k: {"EPE": v[0], "AccR": v[1], "pairs": 1} for k, v in pipeline.items()}}}
+    return {"sections": {"4dmatch": section}}
+
+
+def test_claims_follow_the_numbers():
+    s = REFERENCE_STEPS
+    results = _results_with({"oneshot": (50.0, 60.0), f"diffpcr_s{s}": (55.0, 58.0), "diffpcr_s50": (53.5, 58.0)},
+                            {"none+ndp": (0.10, 50.0), "oneshot+ndp": (0.08, 60.0), "diffpcr+ndp": (0.07, 59.0),
+                             "cpd": (0.20, 30.0)})
+    claims = check_claims(results)
+    assert f"diffpcr(S={s}) IR > oneshot IR on 4dmatch: yes (55.00 vs 50.00)" in claims
+    assert f"diffpcr(S={s}) NFMR > oneshot NFMR on 4dmatch: no (58.00 vs 60.00)" in claims
+    assert any(c.startswith("diffpcr S=50 IR not lower than S=20 by more than 1 point on 4dmatch: no") for c in claims)
+    assert any(c.startswith("diffpcr+NDP EPE < none+ndp, oneshot+ndp, cpd on 4dmatch: yes") for c in claims)
+    assert any(c.startswith("diffpcr+NDP AccR > none+ndp, oneshot+ndp, cpd on 4dmatch: no") for c in claims)
+    # a missing number leaves its claim out instead of guessing
+    del results["sections"]["4dmatch"]["pipeline"]["summary"]["diffpcr+ndp"]
+    assert not any("NDP EPE" in c for c in check_claims(results))
+
+
+def test_render_page_is_pure_and_says_when_nothing_ran():
+    results = {"machine": {"date": "d", "cpu": "c", "cpu_count": 2, "torch_threads": 2, "device": "cpu",
+                           "torch": torch.__version__},
+               "weights": {"path": "w.pt", "sha256": "abc"}, "ablation_weights": None, "seed": 0,
+               "command": "nonrigid bench --results", "sections": {}, "figures": {}, "claims": []}
+    text = render_page(results)
+    assert text.count("Skipped: not run.") == 4 and "No claim could be checked" in text
+    assert "the timestep-conditioning row is not measured" in text
