@@ -13,13 +13,13 @@ Found by ``nonrigid`` through the entry point ``[project.entry-points."nonrigid.
 Per section with ground truth, two tables:
 
 - matcher: IR / NFMR / number of correspondences / seconds per pair of ``oneshot`` (0 steps) and Diff-PCR with
-  every S of ``--steps-list`` (Gaussian start, η = 0), and at S = 20 the backbone start, η = 1 and (with
-  ``--ablation-weights``) the denoiser without timestep conditioning. Every pair is encoded once per model
+  every S of ``--steps-list`` from the Gaussian start and from the backbone start (η = 0), and at S = 20 η = 1
+  and (with ``--ablation-weights``) the denoiser without timestep conditioning. Every pair is encoded once per model
   (exactly as ``diffpcr.model.match_pair`` does, seed ``nonrigid.io.pair_seed(name, seed)``), then each setting
   samples from a fresh generator with that seed; a row's seconds = encode + its sampling + extraction.
 - pipeline: EPE / AccS / AccR / Outlier (full, vis, occ), IR / NFMR and seconds per pair of the user-facing
-  ``nonrigid.pipeline.Pipeline`` with matchers none / oneshot / diffpcr (20 steps) / gt and the NDP back-end at
-  its defaults, and Coherent Point Drift (back-end ``cpd``, matcher none), averaged by
+  ``nonrigid.pipeline.Pipeline`` with matchers none / oneshot / diffpcr (20 steps, the checkpoint's start) / gt
+  and the NDP back-end at its defaults, and Coherent Point Drift (back-end ``cpd``, matcher none), averaged by
   ``nonrigid.metrics.aggregate``.
 
 Every finished row is appended to ``<cache>/rows.jsonl`` under a key made of the dataset, the pair (name and file
@@ -45,7 +45,7 @@ import traceback
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 import torch
@@ -83,8 +83,6 @@ CACTUS_EXTENT = 1.5
 """Largest side (m) of the rescaled cactus source: the file is 0.75 m; the synthetic creatures span 0.5-2 m."""
 MOOSE_SRC, MOOSE_TGT = "cam1_0015.png", "cam1_0009.png"
 FORMAT = "nonrigid-results/1"
-_SUBSETS = ("full", "vis", "occ")
-_FLOW_KEYS = ("EPE", "AccS", "AccR", "Outlier")
 
 
 # ------------------------------------------------------------------------------------------------- row definitions
@@ -430,7 +428,8 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
             if s.ablation and run.ablation_sha is None:
                 continue
             keys[s.key] = _key(kind="matcher", dataset=dataset, pair=src.name, pair_sha=src.digest,
-                               setting=dataclasses.asdict(s), weights=run.ablation_sha if s.ablation else run.weights_sha,
+                               setting=dataclasses.asdict(s),
+                               weights=run.ablation_sha if s.ablation else run.weights_sha,
                                seed=run.seed, device=str(run.device), io=run.opts.config["io"])
         cached = {k: run.cache.get(key) for k, key in keys.items()}
         todo = [s for s in settings if s.key in keys and cached[s.key] is None]
@@ -601,7 +600,8 @@ def _synthetic_pairs(run: _Run, name: str) -> tuple[list[PairSource], dict]:
     split = "test" if root != Path(data) else "the folder itself (no split folders)"
     info = {"root": str(root), "split": split, "available": len(refs), "examined": examined, "dropped": dropped,
             "unreadable": unreadable, "used": len(kept),
-            "filter": f"4DMatch-F: {cfg.stat} rigid-fit residual >= {cfg.threshold} m (nonrigid.fourdmatch.FilterConfig)"}
+            "filter": f"4DMatch-F: {cfg.stat} rigid-fit residual >= {cfg.threshold} m "
+                      "(nonrigid.fourdmatch.FilterConfig)"}
     return kept, info
 
 
@@ -731,8 +731,7 @@ def _moose_preview(run: _Run, src: PairSource, rows: list[dict]) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         render_preview(out, src_np, pair.tgt.cpu().numpy(), warped,
-                       title=f"moose 0015 -> 0009, diffpcr + NDP, chamfer {row['chamfer_before']:.4f} -> "
-                             f"{row['chamfer_after']:.4f} m")
+                       title=f"diffpcr+NDP, chamfer {row['chamfer_before']:.3f} -> {row['chamfer_after']:.3f} m")
     except RuntimeError as exc:  # no off-screen OpenGL here
         return {"status": "skipped", "reason": f"no off-screen rendering ({exc})"}
     return {"status": "ok", "path": str(out), "file": "img/results_moose.png"}
@@ -911,7 +910,8 @@ def check_claims(results: dict) -> list[str]:
             continue
         one = _summary(sections, name, "matcher", "oneshot")
         ref = _summary(sections, name, "matcher", f"diffpcr_s{s}")
-        for key, what in ((f"diffpcr_s{s}", f"diffpcr(S={s})"), (f"diffpcr_s{s}_backbone", f"diffpcr(S={s}, backbone init)")):
+        for key, what in ((f"diffpcr_s{s}", f"diffpcr(S={s})"),
+                          (f"diffpcr_s{s}_backbone", f"diffpcr(S={s}, backbone init)")):
             for metric in ("IR", "NFMR"):
                 a, b = _summary(sections, name, "matcher", key).get(metric), one.get(metric)
                 if a is not None and b is not None:
@@ -991,7 +991,8 @@ def _matcher_lines(matcher: dict) -> list[str]:
 
 def _pipeline_lines(pipeline: dict, with_gt: bool) -> list[str]:
     if with_gt:
-        lines = ["| row | full EPE (m) / AccS / AccR / Outlier (%) | vis | occ | IR (%) | NFMR (%) | s / pair | pairs |",
+        lines = ["| row | full EPE (m) / AccS / AccR / Outlier (%) | vis | occ | IR (%) | NFMR (%) | s / pair "
+                 "| pairs |",
                  "|---|---|---|---|---|---|---|---|"]
     else:
         lines = ["| row | chamfer before (m) | chamfer after (m) | correspondences | s / pair | pairs |",
@@ -1166,8 +1167,8 @@ def run_results(args) -> int:
     ablation = _weights_info(opts.ablation_weights, run.ablation_sha) if opts.ablation_weights else None
     results = {
         "format": FORMAT,
-        # --sections: the whole-page command stays the one of the run that made the other sections
-        "command": previous.get("command") or opts.command(SECTIONS),
+        # --sections: the whole-page command stays the one of the run that made the other sections (else: this one)
+        "command": previous.get("command") or opts.command(),
         "machine": _machine(run.device),
         "seed": run.seed,
         "weights": weights,
