@@ -15,7 +15,7 @@ def test_cactus_oracle_landmarks_below_5mm(testdata, tmp_path):
     out = tmp_path / "cactus_gt"
     code = main(["run", "--source", str(testdata / "cactus/cactus5.ply"), "--target",
                  str(testdata / "cactus/cactus13.ply"), "--matcher", "gt", "--out", str(out), "--quiet",
-                 "--no-preview"])
+                 "--no-preview", "--set", "backend.preset=lndp"])  # LNDP: exact landmarks, no robust/chamfer terms
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["EPE"] < 0.005
