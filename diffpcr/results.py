@@ -928,29 +928,26 @@ def check_claims(results: dict) -> list[str]:
             if other.get("IR") is not None and ref.get("IR") is not None:
                 lines.append(f"diffpcr(S={s}) IR ≥ {what} IR on {name}: {'yes' if ref['IR'] >= other['IR'] else 'no'}"
                              f" ({ref['IR']:.2f} vs {other['IR']:.2f})")
-        ours = _summary(sections, name, "pipeline", "diffpcr+ndp")
-        peers = [(k, _summary(sections, name, "pipeline", k)) for k in ("none+ndp", "oneshot+ndp", "cpd")]
-        peers = [(k, v) for k, v in peers if v.get("EPE") is not None]
-        if ours.get("EPE") is not None and peers:
-            better = all(ours["EPE"] < v["EPE"] for _, v in peers)
-            values = ", ".join(f"{k} {v['EPE']:.4f}" for k, v in peers)
-            lines.append(f"diffpcr+NDP EPE < {', '.join(k for k, _ in peers)} on {name}: {'yes' if better else 'no'} "
-                         f"({ours['EPE']:.4f} m vs {values})")
-            better = all(ours["AccR"] > v["AccR"] for _, v in peers)
-            values = ", ".join(f"{k} {v['AccR']:.2f}" for k, v in peers)
-            lines.append(f"diffpcr+NDP AccR > {', '.join(k for k, _ in peers)} on {name}: {'yes' if better else 'no'} "
-                         f"({ours['AccR']:.2f} % vs {values})")
-    moose = sections.get("moose") or {}
-    if moose.get("status") == "ok":
-        ours = _summary(sections, "moose", "pipeline", "diffpcr+ndp")
-        peers = [(k, _summary(sections, "moose", "pipeline", k)) for k in ("none+ndp", "oneshot+ndp", "cpd")]
-        peers = [(k, v) for k, v in peers if v.get("chamfer_after") is not None]
-        if ours.get("chamfer_after") is not None and peers:
-            better = all(ours["chamfer_after"] < v["chamfer_after"] for _, v in peers)
-            values = ", ".join(f"{k} {v['chamfer_after']:.4f}" for k, v in peers)
-            lines.append(f"diffpcr+NDP chamfer after < {', '.join(k for k, _ in peers)} on moose: "
-                         f"{'yes' if better else 'no'} ({ours['chamfer_after']:.4f} m vs {values})")
+        lines += _pipeline_claims(sections, name, "EPE", "<", "m", 4)
+        lines += _pipeline_claims(sections, name, "AccR", ">", "%", 2)
+    if (sections.get("moose") or {}).get("status") == "ok":
+        lines += _pipeline_claims(sections, "moose", "chamfer_after", "<", "m", 4, label="chamfer after")
     return lines
+
+
+def _pipeline_claims(sections: dict, name: str, key: str, relation: str, unit: str, digits: int,
+                     label: Optional[str] = None) -> list[str]:
+    """One "diffpcr+NDP <key> <relation> every peer" line (peers: none+ndp, oneshot+ndp, cpd), or none when the
+    rows are missing. ``relation`` is "<" (lower is better) or ">"."""
+    ours = _summary(sections, name, "pipeline", "diffpcr+ndp")
+    peers = [(k, _summary(sections, name, "pipeline", k)) for k in ("none+ndp", "oneshot+ndp", "cpd")]
+    peers = [(k, v) for k, v in peers if v.get(key) is not None]
+    if ours.get(key) is None or not peers:
+        return []
+    wins = all((ours[key] < v[key]) if relation == "<" else (ours[key] > v[key]) for _, v in peers)
+    values = ", ".join(f"{k} {v[key]:.{digits}f}" for k, v in peers)
+    return [f"diffpcr+NDP {label or key} {relation} {', '.join(k for k, _ in peers)} on {name}: "
+            f"{'yes' if wins else 'no'} ({ours[key]:.{digits}f} {unit} vs {values})"]
 
 
 # ------------------------------------------------------------------------------------------------- the page

@@ -24,3 +24,14 @@ def testdata() -> Path:
 def _seed_and_threads():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session")
+def offscreen():
+    """Skip (with VTK's reason) where this machine cannot render off screen at all."""
+    from nonrigid import viz
+
+    try:
+        return viz.check_offscreen_rendering()
+    except RuntimeError as exc:
+        pytest.skip(str(exc))

@@ -12,7 +12,6 @@ from PIL import Image
 
 from diffpcr.figures import plot_metric_vs_steps, render_sampling_steps
 from diffpcr.model import match_pair
-from nonrigid import viz
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
 from nonrigid.metrics import coarse_gt_target, inlier_ratio
@@ -20,15 +19,6 @@ from tests.diffpcr.test_model import tiny_model
 from tests.helpers import make_pair_npz
 
 PANEL = (160, 120)
-
-
-@pytest.fixture(scope="module")
-def offscreen():
-    """Skip (with VTK's reason) where this machine cannot render off screen at all."""
-    try:
-        return viz.check_offscreen_rendering()
-    except RuntimeError as exc:
-        pytest.skip(str(exc))
 
 
 def _rows():

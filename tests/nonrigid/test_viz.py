@@ -17,15 +17,6 @@ from nonrigid import viz
 from nonrigid.errors import InputError
 
 
-@pytest.fixture(scope="module")
-def offscreen():
-    """Skip (with VTK's reason) where this machine cannot render off screen at all."""
-    try:
-        return viz.check_offscreen_rendering()
-    except RuntimeError as exc:
-        pytest.skip(str(exc))
-
-
 def _pair(num: int = 300):
     rng = np.random.default_rng(0)
     src = rng.normal(size=(num, 3))
