@@ -24,18 +24,11 @@ SETTINGS = (("oneshot (0 steps)", 0, "gaussian"), ("S=20, Gaussian start", 20, "
 
 def select_test_pairs(data: str | Path, count: int) -> list:
     """The first ``count`` 4DMatch-F pairs (default filter) of ``data``'s test split, as PairRef."""
-    from nonrigid.fourdmatch import FilterConfig, filter_pairs, find_pairs
+    from nonrigid.fourdmatch import FilterConfig, find_pairs, first_kept
 
     from .data import split_root
 
-    kept = []
-    for ref in find_pairs(split_root(data, "test")):  # the same selection as `bench --results`
-        if len(kept) >= count:
-            break
-        row = filter_pairs([ref], FilterConfig(), progress=False)[0]
-        if row.get("kept") and not row.get("error"):
-            kept.append(ref)
-    return kept
+    return first_kept(find_pairs(split_root(data, "test")), count, FilterConfig())[0]  # as `bench --results`
 
 
 def measure(weights: str | Path, refs: list, seed: int = 0) -> dict:

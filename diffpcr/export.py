@@ -12,10 +12,11 @@ loads with ``diffpcr.model.load_model`` and the ``diffpcr`` / ``oneshot`` matche
 from __future__ import annotations
 
 import argparse
-import hashlib
 import sys
 from pathlib import Path
 from typing import Optional
+
+from nonrigid.fsutil import file_sha256
 
 from .model import DiffPCR, load_checkpoint, save_checkpoint
 
@@ -24,13 +25,8 @@ __all__ = ["sha256", "export_weights", "main"]
 _PROVENANCE_KEYS = ("epoch", "step", "data")
 
 
-def sha256(path: str | Path, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            digest.update(block)
-    return digest.hexdigest()
+sha256 = file_sha256
+"""Hex SHA-256 of a file's bytes (``nonrigid.fsutil.file_sha256``)."""
 
 
 _INFERENCE_SECTIONS = ("sampler", "correspondence")

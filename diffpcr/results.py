@@ -52,7 +52,7 @@ import torch
 
 from nonrigid.errors import InputError
 from nonrigid.evaluation import append_result, read_results
-from nonrigid.fsutil import write_json, write_text
+from nonrigid.fsutil import file_sha256, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 
 __all__ = [
@@ -329,14 +329,6 @@ def _key(**parts) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
-def _file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 @dataclass(frozen=True)
 class PairSource:
     """A pair file of a section: name (drives the pair's seed), path, sha256 prefix of the file."""
@@ -361,8 +353,8 @@ class _Run:
         self.cache = RowCache(opts.cache)
         self.device = torch.device(opts.config["device"])
         self.seed = int(opts.config["seed"])
-        self.weights_sha = _file_sha256(opts.weights)
-        self.ablation_sha = _file_sha256(opts.ablation_weights) if opts.ablation_weights else None
+        self.weights_sha = file_sha256(opts.weights)
+        self.ablation_sha = file_sha256(opts.ablation_weights) if opts.ablation_weights else None
         self.version = __version__
         # Load both networks now: bad weights stop the run (exit 2) before any measurement.
         from .model import load_model
@@ -470,7 +462,7 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
     if "weights" in matcher:
         matcher["weights"] = run.weights_sha  # the file's content, not its path
     if "path" in matcher:
-        matcher["path"] = _file_sha256(Path(matcher["path"]))[:16]
+        matcher["path"] = file_sha256(Path(matcher["path"]))[:16]
     return _key(kind="pipeline", dataset=dataset, pair=src.name, pair_sha=src.digest, matcher=matcher,
                 backend=spec.backend, seed=run.seed, device=str(run.device), io=run.opts.config["io"],
                 eval=run.opts.config["eval"], version=run.version)
@@ -568,7 +560,7 @@ def _summaries(rows: list[dict], order: list[str]) -> dict:
 
 # ------------------------------------------------------------------------------------------------- data selection
 def _synthetic_pairs(run: _Run, name: str) -> tuple[list[PairSource], dict]:
-    from nonrigid.fourdmatch import FilterConfig, filter_pairs, find_pairs
+    from nonrigid.fourdmatch import FilterConfig, find_pairs, first_kept
 
     from .data import split_root
 
@@ -582,24 +574,13 @@ def _synthetic_pairs(run: _Run, name: str) -> tuple[list[PairSource], dict]:
     except InputError as exc:
         raise _Skip(f"{flag} {data}: {exc.message}") from None
     cfg = FilterConfig()
-    kept, examined, dropped, unreadable = [], 0, 0, 0
-    for ref in refs:
-        if len(kept) >= run.opts.pairs:
-            break
-        row = filter_pairs([ref], cfg, progress=False)[0]
-        examined += 1
-        if row.get("error"):
-            unreadable += 1
-        elif row["kept"]:
-            kept.append(PairSource(ref.name, ref.path, _file_sha256(ref.path)[:16]))
-        else:
-            dropped += 1
+    refs_kept, counts = first_kept(refs, run.opts.pairs, cfg)
+    kept = [PairSource(ref.name, ref.path, file_sha256(ref.path)[:16]) for ref in refs_kept]
     if not kept:
         raise _Skip(f"{flag} {data}: none of its {len(refs)} test pairs passes 4DMatch-F "
                     f"({cfg.stat} rigid residual >= {cfg.threshold} m)")
     split = "test" if root != Path(data) else "the folder itself (no split folders)"
-    info = {"root": str(root), "split": split, "available": len(refs), "examined": examined, "dropped": dropped,
-            "unreadable": unreadable, "used": len(kept),
+    info = {"root": str(root), "split": split, "available": len(refs), **counts, "used": len(kept),
             "filter": f"4DMatch-F: {cfg.stat} rigid-fit residual >= {cfg.threshold} m "
                       "(nonrigid.fourdmatch.FilterConfig)"}
     return kept, info
@@ -631,7 +612,7 @@ def _cactus_pairs(run: _Run) -> tuple[list[PairSource], dict]:
             except InputError as exc:
                 failures.append(f"cactus{a} -> cactus{b} (seed {i}): {exc.message}")
                 continue
-        pairs.append(PairSource(f"cactus/cactus{a}_cactus{b}.npz", path, _file_sha256(path)[:16]))
+        pairs.append(PairSource(f"cactus/cactus{a}_cactus{b}.npz", path, file_sha256(path)[:16]))
     if not pairs:
         raise _Skip("no cactus view pair could be rendered: " + "; ".join(failures))
     info = {"root": str(folder), "poses": [list(p) for p in cactus_pose_pairs(run.opts.cactus_pairs)],
@@ -659,7 +640,7 @@ def _moose_pair(run: _Run) -> tuple[list[PairSource], dict]:
                                                 "--out", str(path)])
     info = {"root": str(folder), "used": 1, "commands": [command],
             "lepard_file": str(lepard) if lepard.is_file() else None}
-    return [PairSource("moose/cam1_0015_cam1_0009.npz", path, _file_sha256(path)[:16])], info
+    return [PairSource("moose/cam1_0015_cam1_0009.npz", path, file_sha256(path)[:16])], info
 
 
 # ------------------------------------------------------------------------------------------------- sections

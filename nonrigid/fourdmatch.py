@@ -35,6 +35,7 @@ __all__ = [
     "rigid_residuals",
     "residual_statistic",
     "filter_pairs",
+    "first_kept",
 ]
 
 
@@ -160,6 +161,26 @@ def filter_pairs(refs: list[PairRef], cfg: FilterConfig, progress: bool = True) 
         value = residual_statistic(rigid_residuals(pair.src, moved), cfg.stat)
         rows.append({"pair": ref.name, "residual": value, "kept": bool(value >= cfg.threshold)})
     return rows
+
+
+def first_kept(refs: list[PairRef], count: int, cfg: FilterConfig) -> tuple[list[PairRef], dict]:
+    """The first ``count`` pairs of ``refs`` (in order) that the filter keeps, reading only as many as needed.
+
+    Returns (kept refs, {"examined", "dropped", "unreadable"} counts of the pairs read).
+    """
+    kept, counts = [], {"examined": 0, "dropped": 0, "unreadable": 0}
+    for ref in refs:
+        if len(kept) >= count:
+            break
+        row = filter_pairs([ref], cfg, progress=False)[0]
+        counts["examined"] += 1
+        if row.get("error"):
+            counts["unreadable"] += 1
+        elif row["kept"]:
+            kept.append(ref)
+        else:
+            counts["dropped"] += 1
+    return kept, counts
 
 
 def confusion(rows: list[dict], manifest_names: list[str]) -> dict:

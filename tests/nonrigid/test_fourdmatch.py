@@ -4,7 +4,7 @@ import torch
 
 from nonrigid.cli import main
 from nonrigid.errors import InputError
-from nonrigid.fourdmatch import FilterConfig, filter_pairs, find_pairs, rigid_residuals
+from nonrigid.fourdmatch import FilterConfig, filter_pairs, find_pairs, first_kept, rigid_residuals
 from tests.helpers import make_pair_npz
 
 
@@ -44,3 +44,16 @@ def test_filter_keeps_nonrigid_and_writes_manifest(tmp_path):
     assert main(["filter", "--data", str(tmp_path / "d"), "--manifest", str(manifest), "--out", str(out),
                  "--quiet"]) == 0
     assert (out / "manifest.txt").read_text() == "s/rigid.npz\n"
+
+
+def test_first_kept_reads_only_what_it_needs_and_agrees_with_filter_pairs(tmp_path):
+    for i, amplitude in enumerate((0.0, 0.1, 0.1, 0.1)):
+        make_pair_npz(tmp_path / "s" / f"p{i}.npz", n=200, seed=i, amplitude=amplitude)
+    (tmp_path / "s" / "p9.npz").write_bytes(b"not a zip")
+    refs = find_pairs(tmp_path)
+    cfg = FilterConfig()
+    twin = [r for r, row in zip(refs, filter_pairs(refs, cfg, progress=False)) if row["kept"]]
+    kept, counts = first_kept(refs, 2, cfg)
+    assert kept == twin[:2] and counts == {"examined": 3, "dropped": 1, "unreadable": 0}
+    kept, counts = first_kept(refs, 10, cfg)
+    assert kept == twin and counts == {"examined": 5, "dropped": 1, "unreadable": 1}
