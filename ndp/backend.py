@@ -8,6 +8,7 @@ Registered in ``pyproject.toml`` as ``[project.entry-points."nonrigid.backends"]
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Optional
 
 import torch
@@ -22,7 +23,7 @@ __all__ = ["NDPBackend"]
 
 
 DEFAULT_CHAMFER_PRESET = "reference_consecutive"
-DEFAULT_LANDMARK_PRESET = "mixed"
+DEFAULT_LANDMARK_PRESET = "robust"
 
 
 def _default_preset(has_correspondences: bool) -> str:
@@ -64,6 +65,13 @@ class NDPBackend:
         options.setdefault("preset", _default_preset(has_correspondences))
         return NDPConfig.from_options(self._with_seed(options))
 
+    def _chamfer_config(self) -> NDPConfig:
+        """The chamfer-only fallback: the user's options on the chamfer preset, landmark settings dropped."""
+        options = {k: v for k, v in self.options.items() if k != "preset"}
+        options["preset"] = DEFAULT_CHAMFER_PRESET
+        options["loss"] = "chamfer"
+        return NDPConfig.from_options(self._with_seed(options))
+
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
         """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
         t0 = time.perf_counter()
@@ -77,14 +85,41 @@ class NDPBackend:
             src_l = correspondences.src_points.to(device=self.device, dtype=src.dtype)
             tgt_l = correspondences.tgt_points.to(device=self.device, dtype=src.dtype)
             weights = correspondences.confidence.to(device=self.device, dtype=src.dtype)
-        result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
+        preset = self.options.get("preset", _default_preset(correspondences is not None))
+        fallback = None
+        if src_l is not None and cfg.min_trusted_landmarks > 0:
+            usable = int((weights > 0).sum()) if cfg.use_confidence else int(src_l.shape[0])
+            if usable < cfg.min_trusted_landmarks:
+                fallback = (f"chamfer: {usable} usable correspondence(s) < min_trusted_landmarks="
+                            f"{cfg.min_trusted_landmarks}")
+        result = None
+        if fallback is None:
+            result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
+            trusted = result.diagnostics.get("landmarks_trusted")
+            if trusted is not None and trusted < cfg.min_trusted_landmarks:
+                fallback = (f"chamfer: only {trusted} of {result.diagnostics['landmarks_given']} landmarks agree "
+                            f"with the robust fit (residual < {result.diagnostics['trust_radius']:.4g} m; "
+                            f"min_trusted_landmarks={cfg.min_trusted_landmarks})")
+        if fallback is not None:
+            # Too few trustworthy matches: the result chamfer-only NDP gives (--matcher none), so that a bad
+            # set of correspondences can never make the registration worse than ignoring it.
+            rejected = None if result is None else result.diagnostics
+            cfg = self._chamfer_config()
+            preset = DEFAULT_CHAMFER_PRESET
+            result = NDPOptimizer(cfg).fit(src, tgt)
+            warnings.warn(f"NDP: {fallback}; fitted without correspondences", RuntimeWarning, stacklevel=2)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         deformation = result.deformation
         diagnostics = dict(result.diagnostics)
+        if fallback is not None:
+            diagnostics["fallback"] = fallback
+            if rejected is not None:
+                diagnostics["rejected_fit"] = {k: rejected.get(k) for k in ("landmarks_given", "landmarks_trusted",
+                                                                            "trust_radius", "robust_scale")}
         diagnostics.update(
             backend="ndp",
-            preset=self.options.get("preset", _default_preset(correspondences is not None)),
+            preset=preset,
             config=cfg.to_dict(),
             converged=result.converged,
             seconds=time.perf_counter() - t0,

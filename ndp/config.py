@@ -78,7 +78,21 @@ class NDPConfig:
     landmark_scale: float = 0.05
     """Scale s of the robust landmark penalties (m): residuals well above it have bounded or no influence."""
     landmark_scale_adaptive: float = 0.0
-    """If > 0, the robust scale of each level is max(landmark_scale, this * median residual at the level's start)."""
+    """If > 0, the robust scale of each level is max(landmark_scale, this * median residual at the level's start);
+    with landmark_scale_decay < 1 only level 0 takes its scale from the residuals (see there)."""
+    landmark_scale_decay: float = 1.0
+    """Annealed robust scale (graduated non-convexity over the pyramid): < 1 gives level i the scale
+    max(landmark_scale, s_0 · decay^i), s_0 = max(landmark_scale, landmark_scale_adaptive · median residual at
+    level 0). The coarse levels see a wide, nearly quadratic penalty; the fine levels a scale at the noise
+    level (landmark_scale), where outliers no longer pull. 1: no annealing."""
+    landmark_normalize: bool = False
+    """Divide the robust penalty by s² (Geman-McClure becomes r² / (s² + r²), in [0, 1)): as the scale anneals
+    down, clean landmarks stay stiff against the chamfer term instead of fading with s²."""
+    min_trusted_landmarks: int = 0
+    """After a robust fit, the landmarks whose final residual is below trust_factor · (last level's scale) are
+    'trusted'; with fewer than this many the back-end refits chamfer-only (and says so). 0: never."""
+    trust_factor: float = 2.0
+    """See min_trusted_landmarks."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -102,7 +116,11 @@ class NDPConfig:
         for name in ("lr", "output_scale", "landmark_scale", "sqrt_eps", "rotation_eps"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
-        for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive"):
+        if not 0 < self.landmark_scale_decay <= 1:
+            bad("landmark_scale_decay", f"must be in (0, 1], got {self.landmark_scale_decay}")
+        if self.min_trusted_landmarks < 0:
+            bad("min_trusted_landmarks", f"must be >= 0, got {self.min_trusted_landmarks}")
+        for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor"):
             if getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
@@ -154,6 +172,17 @@ PRESETS: dict[str, dict] = {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.05, "landmark_scale_adaptive": 3.0,
         "use_confidence": True,
+    },
+    # The default with correspondences: mixed, with graduated non-convexity over the pyramid. The
+    # Geman-McClure scale starts wide (3x the median residual) and halves per level down to the noise
+    # level; the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
+    # pulling; fewer than 8 landmarks that agree with the result -> chamfer-only refit. Chosen on the
+    # synthetic validation split (docs/PRUNING.md).
+    "robust": {
+        "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
+        "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
+        "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
+        "min_trusted_landmarks": 8, "trust_factor": 2.0,
     },
 }
 """Named override sets on top of the :class:`NDPConfig` defaults."""

@@ -156,32 +156,37 @@ def residual_norms(pred: torch.Tensor, tgt: torch.Tensor) -> torch.Tensor:
     return (pred - tgt).square().sum(1).sqrt()
 
 
-def landmark_penalty(sq_res: torch.Tensor, kind: str = "l2", scale: float = 0.05) -> torch.Tensor:
+def landmark_penalty(sq_res: torch.Tensor, kind: str = "l2", scale: float = 0.05,
+                     normalize: bool = False) -> torch.Tensor:
     """ρ of squared residuals sq_res: (K,) -> (K,).
 
     - "l2": r² (the reference);
     - "geman_mcclure": s² r² / (s² + r²): ≈ r² for r ≪ s, → s² for r ≫ s; its gradient peaks at
       r = s/√3 and decays as 1/r³, so a far outlier barely pulls;
     - "truncated": min(r², s²): no gradient at all beyond s.
+
+    ``normalize`` divides the robust penalties by s² (ρ/s² ∈ [0, 1]: r²/(s² + r²), min(r²/s², 1)), the
+    form of graduated non-convexity, whose inlier stiffness grows as the scale anneals down; "l2" is
+    never rescaled.
     """
     if kind == "l2":
         return sq_res
     s2 = float(scale) ** 2
     if kind == "geman_mcclure":
-        return s2 * sq_res / (s2 + sq_res)
+        return sq_res / (s2 + sq_res) if normalize else s2 * sq_res / (s2 + sq_res)
     if kind == "truncated":
-        return sq_res.clamp_max(s2)
+        return (sq_res / s2).clamp_max(1.0) if normalize else sq_res.clamp_max(s2)
     raise ValueError(f"unknown landmark loss {kind!r}; expected l2, geman_mcclure or truncated")
 
 
 def landmark_loss(pred: torch.Tensor, tgt: torch.Tensor, weights: Optional[torch.Tensor] = None,
-                  kind: str = "l2", scale: float = 0.05) -> torch.Tensor:
+                  kind: str = "l2", scale: float = 0.05, normalize: bool = False) -> torch.Tensor:
     """(Weighted) mean landmark penalty Σ w_k ρ(‖pred_k − tgt_k‖) / Σ w_k.
 
     Args:
         pred: (K, 3) warped source landmarks; tgt: (K, 3) target landmarks.
         weights: (K,) non-negative, or None (plain mean: the reference's mean squared distance).
-        kind, scale: see :func:`landmark_penalty`.
+        kind, scale, normalize: see :func:`landmark_penalty`.
 
     Returns:
         () scalar; 0 (finite, with zero gradient) when K = 0 or every weight is 0 — callers that
@@ -190,7 +195,7 @@ def landmark_loss(pred: torch.Tensor, tgt: torch.Tensor, weights: Optional[torch
     if pred.ndim != 2 or pred.shape[1] != 3 or pred.shape != tgt.shape:
         raise ValueError(f"landmark_loss: pred and tgt must both be (K, 3), got {tuple(pred.shape)} "
                          f"and {tuple(tgt.shape)}")
-    rho = landmark_penalty((pred - tgt).square().sum(1), kind, scale)  # (K,)
+    rho = landmark_penalty((pred - tgt).square().sum(1), kind, scale, normalize)  # (K,)
     if weights is None:
         return rho.sum() / max(rho.shape[0], 1)
     if weights.shape != rho.shape:

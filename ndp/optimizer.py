@@ -218,7 +218,7 @@ class NDPOptimizer:
             x_in = torch.cat(parts) if len(parts) > 1 else parts[0]  # (K + S, 3)
             code = level.encode(x_in)
             k = 0 if src_l is None else src_l.shape[0]
-            scale = self._robust_scale(src_l, tgt_l) if use_landmarks else cfg.landmark_scale
+            scale = self._robust_scale(src_l, tgt_l, level_idx, robust_scales) if use_landmarks else cfg.landmark_scale
             robust_scales.append(scale)
 
             history: list[float] = []
@@ -229,7 +229,7 @@ class NDPOptimizer:
                 moved = level.move(x_in, code)
                 loss = None
                 if use_landmarks:
-                    loss = landmark_loss(moved[:k], tgt_l, w, cfg.landmark_loss, scale)
+                    loss = landmark_loss(moved[:k], tgt_l, w, cfg.landmark_loss, scale, cfg.landmark_normalize)
                 if use_chamfer:
                     cd = target(moved[k:], trunc_sq, cfg.sqrt_eps)
                     loss = cd if loss is None else loss + w_cd * cd
@@ -281,12 +281,24 @@ class NDPOptimizer:
         )
         if use_landmarks and cfg.landmark_loss != "l2":
             diagnostics["robust_scale"] = robust_scales
+        if use_landmarks:
+            residuals = (src_l - tgt_l).norm(dim=1)  # (K,) after the last level
+            trust_radius = cfg.trust_factor * robust_scales[-1]
+            diagnostics["landmarks_trusted"] = int((residuals < trust_radius).sum())
+            diagnostics["trust_radius"] = float(trust_radius)
+            diagnostics["landmark_residual_median"] = float(residuals.median()) if k else None
         pyramid.diagnostics = dict(diagnostics)
         return DeformationResult(pyramid, loss_history, iterations, converged, stop_reasons, diagnostics)
 
-    def _robust_scale(self, src_l: torch.Tensor, tgt_l: torch.Tensor) -> float:
+    def _robust_scale(self, src_l: torch.Tensor, tgt_l: torch.Tensor, level_idx: int,
+                      previous: list[float]) -> float:
+        """The robust scale of level ``level_idx`` (``previous``: the scales of the levels before it)."""
         cfg = self.cfg
-        if cfg.landmark_loss == "l2" or cfg.landmark_scale_adaptive <= 0:
+        if cfg.landmark_loss == "l2":
+            return cfg.landmark_scale
+        if cfg.landmark_scale_decay < 1 and level_idx > 0:
+            return max(cfg.landmark_scale, previous[-1] * cfg.landmark_scale_decay)
+        if cfg.landmark_scale_adaptive <= 0:
             return cfg.landmark_scale
         median = float((src_l - tgt_l).square().sum(1).sqrt().median())
         return max(cfg.landmark_scale, cfg.landmark_scale_adaptive * median)

@@ -31,6 +31,8 @@ def _common(debug_only: bool = False) -> argparse.ArgumentParser:
     parent.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, dotted keys, e.g. backend.levels=9 (repeatable)")
     parent.add_argument("--matcher", default=None, help="matcher plugin (none, gt, lepard-file, ...)")
+    parent.add_argument("--pruner", default=None,
+                        help="correspondence pruner run between match and deform (consistency, none)")
     parent.add_argument("--backend", default=None, help="back-end plugin (ndp, rigid, identity, idw)")
     parent.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     parent.add_argument("--device", default=None, help="cpu or cuda")
@@ -80,15 +82,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", default=[], help="run only these benchmarks (ndp, ...)")
     p.add_argument("--results", action="store_true",
                    help="write the results page (RESULTS.md, results.json, plots) instead of bench.json")
-    g = p.add_argument_group("results page (--results; the nonrigid.reports plugin 'results')")
+    g = p.add_argument_group("data benchmarks (--results: the results page; --only contamination)")
     g.add_argument("--weights", default=None, help="Diff-PCR checkpoint (default: the shipped weights)")
     g.add_argument("--ablation-weights", default=None,
                    help="checkpoint trained with denoiser.use_timestep=false (the timestep-conditioning row)")
     g.add_argument("--data-4dmatch", default=None, help="4DMatch-format folder; its test split is used")
     g.add_argument("--data-4dlomatch", default=None, help="4DLoMatch-format folder; its test split is used")
-    g.add_argument("--pairs", type=int, default=12, help="first N pairs after 4DMatch-F filtering (sorted)")
+    g.add_argument("--pairs", type=int, default=None,
+                   help="first N pairs after 4DMatch-F filtering (sorted; default 12 for --results, 3 for contamination)")
+    g.add_argument("--split", default=None, choices=["val", "test"],
+                   help="contamination: split of the --data-* folders (default test; val writes no page)")
+    g.add_argument("--docs", default=None, help="contamination: folder of its page, JSON and plot (default docs)")
     g.add_argument("--steps-list", default="1,2,3,10,20,50,100", help="reverse-step counts of the matcher table")
-    g.add_argument("--cactus-pairs", type=int, default=6, help="cactus pose pairs rendered as partial views")
+    g.add_argument("--cactus-pairs", type=int, default=None,
+                   help="cactus pose pairs rendered as partial views (default 6 for --results, 3 for contamination)")
     g.add_argument("--cactus-extent", type=float, default=1.5, help="largest side of the rescaled cactus (metres)")
     g.add_argument("--sections", default=None,
                    help="comma list of 4dmatch,4dlomatch,cactus,moose to (re)measure; others are kept from "
@@ -130,7 +137,7 @@ def _config(args, base: dict | None = None) -> dict:
     from .pipeline import resolve_config
 
     return resolve_config(args.config, args.overrides, matcher=args.matcher, backend=args.backend,
-                          seed=args.seed, device=args.device, base=base)
+                          pruner=getattr(args, "pruner", None), seed=args.seed, device=args.device, base=base)
 
 
 def _print(args, text: str) -> None:
@@ -263,8 +270,12 @@ def cmd_bench(args) -> int:
     if args.results:
         return _run_report("results", args)
     config = _config(args)
+    data = {name: folder for name, folder in (("4dmatch", args.data_4dmatch), ("4dlomatch", args.data_4dlomatch))
+            if folder}
+    options = {"data": data, "pairs": args.pairs, "cactus_pairs": args.cactus_pairs, "split": args.split,
+               "out": args.docs, "cache": args.cache}
     results = run_bench(config, out=Path(args.out or "."), repeats=args.repeats, testdata=args.testdata,
-                        only=args.only, quiet=args.quiet)
+                        only=args.only, quiet=args.quiet, options=options)
     _print(args, json.dumps(results, indent=2))
     return 0
 

@@ -1,4 +1,4 @@
-"""The staged pipeline: load → match → deform → interpolate → evaluate → export.
+"""The staged pipeline: load → match → prune → deform → interpolate → evaluate → export.
 
 Stages are plain functions over typed values; :class:`Pipeline` calls them in order, times each
 one and keeps the matcher (which may hold network weights) across pairs.
@@ -7,6 +7,7 @@ Configuration is one nested dict (YAML-compatible), resolved from the code defau
 optional ``--config`` file and ``--set dotted.key=value`` overrides::
 
     matcher: {name: none, ...options of that matcher}
+    pruner: {name: consistency, ...options of that pruner}
     backend: {name: ndp, ...options of that back-end}
     seed: 0
     device: cpu
@@ -36,7 +37,7 @@ from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
 from .errors import InputError
 from .fsutil import write_json
 from .io import load_pair, pair_seed
-from .registry import build_backend, build_matcher
+from .registry import build_backend, build_matcher, build_pruner
 from .types import Correspondences, PointCloudPair, RegistrationResult
 
 __all__ = [
@@ -56,6 +57,9 @@ DEFAULT_CONFIG: dict = {
     # Diff-PCR with the shipped weights (diffpcr/weights/diffpcr_small.pt) feeding NDP; ``--matcher none`` gives
     # chamfer-only NDP without any learned component.
     "matcher": {"name": "diffpcr"},
+    # Rejects matches inconsistent with a smooth deformation before the back-end sees them
+    # (nonrigid/pruners.py); ``--pruner none`` passes every match through.
+    "pruner": {"name": "consistency"},
     "backend": {"name": "ndp"},
     "seed": 0,
     "device": "cpu",
@@ -102,6 +106,7 @@ def resolve_config(
     *,
     matcher: str | None = None,
     backend: str | None = None,
+    pruner: str | None = None,
     seed: int | None = None,
     device: str | None = None,
     base: dict | None = None,
@@ -119,11 +124,13 @@ def resolve_config(
         config["matcher"] = {"name": matcher} if config["matcher"].get("name") != matcher else config["matcher"]
     if backend is not None:
         config["backend"] = {"name": backend} if config["backend"].get("name") != backend else config["backend"]
+    if pruner is not None:
+        config["pruner"] = {"name": pruner} if config["pruner"].get("name") != pruner else config["pruner"]
     apply_overrides(config, overrides)
     unknown = sorted(set(config) - set(DEFAULT_CONFIG))
     if unknown:
         raise InputError("--config/--set", f"unknown top-level key(s): {', '.join(unknown)}")
-    for section in ("matcher", "backend"):
+    for section in ("matcher", "pruner", "backend"):
         if not isinstance(config[section], dict) or not config[section].get("name"):
             raise InputError("--config/--set", f"{section} must be a mapping with a 'name'")
     if config["device"] not in ("cpu", "cuda") and not str(config["device"]).startswith("cuda:"):
@@ -158,8 +165,11 @@ class Pipeline:
         self.eval_cfg = build_dataclass(EvalConfig, config["eval"], "eval")
         self.matcher_name = config["matcher"]["name"]
         self.backend_name = config["backend"]["name"]
+        self.pruner_name = config["pruner"]["name"]
         self.matcher = build_matcher(self.matcher_name, _plugin_options(config["matcher"]),
                                      device=self.device, seed=config["seed"])
+        self.pruner = build_pruner(self.pruner_name, _plugin_options(config["pruner"]), device=self.device,
+                                   seed=config["seed"])
         # Fail on bad back-end options now rather than after matching.
         build_backend(self.backend_name, _plugin_options(config["backend"]), device=self.device, seed=config["seed"])
 
@@ -168,20 +178,51 @@ class Pipeline:
                          gt=self.io_cfg.gt)
 
     def run(self, pair: PointCloudPair, seed: int | None = None) -> RegistrationResult:
-        """match → deform → interpolate → evaluate. ``seed`` defaults to the config's seed."""
+        """match → prune → deform → interpolate → evaluate. ``seed`` defaults to the config's seed.
+
+        ``result.correspondences`` are the pruned matches the back-end used; the metrics' IR / NFMR are
+        those of the matcher's raw output (the paper's matcher metrics) and ``metrics["pruned"]`` those
+        of the pruned set.
+        """
         seed = self.config["seed"] if seed is None else seed
         torch.manual_seed(seed)
         pair = pair.to(self.device)
-        timings: dict[str, float] = {}
-        diagnostics: dict = {"seed": seed}
-
         t0 = time.perf_counter()
         with torch.no_grad():
             corr = self.matcher.match(pair)
         _sync(self.device)
-        timings["match"] = time.perf_counter() - t0
+        match_seconds = time.perf_counter() - t0
         uses_matches = getattr(self.matcher, "produces_matches", True)
+        return self.register(pair, corr if uses_matches else None, seed, timings={"match": match_seconds})
+
+    def register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None = None,
+                 timings: Optional[dict] = None) -> RegistrationResult:
+        """prune → deform → interpolate → evaluate for correspondences made elsewhere (None: none at all).
+
+        ``run`` calls this after its matcher; benchmarks call it with correspondences they built
+        (e.g. contaminated ground truth).
+        """
+        seed = self.config["seed"] if seed is None else seed
+        torch.manual_seed(seed)
+        pair = pair.to(self.device)
+        timings = dict(timings or {})
+        diagnostics: dict = {"seed": seed}
+        uses_matches = corr is not None
+        if corr is None:
+            corr = Correspondences.empty(pair.src, matcher=self.matcher_name)
         diagnostics["num_correspondences"] = len(corr)
+
+        raw_corr = corr
+        if uses_matches:
+            corr = Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points.to(self.device),
+                                   corr.tgt_points.to(self.device), corr.confidence.to(self.device), dict(corr.meta))
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                corr = self.pruner.prune(pair, corr)
+            _sync(self.device)
+            timings["prune"] = time.perf_counter() - t0
+            diagnostics["prune"] = dict(corr.meta.get("prune", {}))
+            diagnostics["num_correspondences_kept"] = len(corr)
 
         t0 = time.perf_counter()
         backend = build_backend(self.backend_name, _plugin_options(self.config["backend"]), device=self.device, seed=seed)
@@ -199,7 +240,10 @@ class Pipeline:
             raise RuntimeError(f"{pair.name}: the fitted deformation produced non-finite flow")
 
         t0 = time.perf_counter()
-        metrics = evaluate(pair, flow, corr if uses_matches else None, self.eval_cfg)
+        metrics = evaluate(pair, flow, raw_corr if uses_matches else None, self.eval_cfg)
+        if metrics is not None and uses_matches:
+            pruned = evaluate(pair, flow, corr, self.eval_cfg)
+            metrics["pruned"] = {key: pruned[key] for key in ("IR", "NFMR", "num_correspondences")}
         timings["evaluate"] = time.perf_counter() - t0
         from .metrics import chamfer_l1
 

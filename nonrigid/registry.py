@@ -10,6 +10,8 @@ Plugin classes are built as ``Plugin(options: dict, *, device: torch.device, see
 must raise :class:`nonrigid.errors.InputError` for unknown or bad options.
 
 - Matcher: ``match(pair: PointCloudPair) -> Correspondences``
+- Pruner: ``prune(pair: PointCloudPair, correspondences: Correspondences) -> Correspondences``, a subset
+  with updated confidences and ``meta["prune"]`` saying what was dropped and why (``nonrigid.pruners.prune_meta``)
 - Backend: ``fit(pair: PointCloudPair, correspondences: Correspondences | None) -> Deformation``
 """
 
@@ -22,10 +24,13 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["MATCHER_GROUP", "BACKEND_GROUP", "available", "load_plugin", "build_matcher", "build_backend"]
+__all__ = ["MATCHER_GROUP", "PRUNER_GROUP", "BACKEND_GROUP", "available", "load_plugin", "build_matcher",
+           "build_pruner", "build_backend"]
 
 MATCHER_GROUP = "nonrigid.matchers"
+PRUNER_GROUP = "nonrigid.pruners"
 BACKEND_GROUP = "nonrigid.backends"
+_KINDS = {MATCHER_GROUP: "matcher", PRUNER_GROUP: "pruner", BACKEND_GROUP: "backend"}
 
 
 def _entry_points(group: str) -> dict[str, metadata.EntryPoint]:
@@ -41,7 +46,7 @@ def load_plugin(group: str, name: str) -> Any:
     """The plugin class registered as ``name``; InputError naming the choices when unknown."""
     eps = _entry_points(group)
     if name not in eps:
-        kind = "matcher" if group == MATCHER_GROUP else "backend"
+        kind = _KINDS.get(group, group)
         raise InputError(f"--{kind}", f"unknown {kind} {name!r}; available: {', '.join(sorted(eps)) or 'none'}")
     return eps[name].load()
 
@@ -52,6 +57,10 @@ def _build(group: str, name: str, options: dict, device: torch.device, seed: int
 
 def build_matcher(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
     return _build(MATCHER_GROUP, name, options or {}, device, seed)
+
+
+def build_pruner(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
+    return _build(PRUNER_GROUP, name, options or {}, device, seed)
 
 
 def build_backend(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:

@@ -32,5 +32,9 @@ sqrt_eps: 1.0e-12
 landmark_loss: l2
 landmark_scale: 0.05
 landmark_scale_adaptive: 0.0
+landmark_scale_decay: 1.0   # 1: no annealing of the robust scale over the levels
+landmark_normalize: false
+min_trusted_landmarks: 0    # 0: never refit chamfer-only after a robust fit
+trust_factor: 2.0
 use_confidence: false
 min_landmarks: 3          # fewer landmarks: chamfer fallback with a warning

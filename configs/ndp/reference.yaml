@@ -31,5 +31,9 @@ sqrt_eps: 1.0e-12         # sqrt(d^2 + eps): finite gradient at d = 0
 landmark_loss: l2         # l2 | geman_mcclure | truncated
 landmark_scale: 0.05
 landmark_scale_adaptive: 0.0
+landmark_scale_decay: 1.0   # 1: no annealing of the robust scale over the levels
+landmark_normalize: false
+min_trusted_landmarks: 0    # 0: never refit chamfer-only after a robust fit
+trust_factor: 2.0
 use_confidence: false
 min_landmarks: 3

@@ -59,6 +59,8 @@ def register(subparsers, parents=()) -> None:
     synth.add_argument("--amplitude", type=float, default=defaults.amplitude, help="deformation amplitude multiplier (default 1)")
     synth.add_argument("--splits", type=float, nargs=3, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
                        help="shares of SHAPES per split (default 0.8 0.1 0.1)")
+    synth.add_argument("--only-split", action="append", choices=["train", "val", "test"], default=None,
+                       help="write only this split's pairs, identical to those of a full run (repeatable)")
     synth.set_defaults(func=run_synth)
 
     convert = subparsers.add_parser(
@@ -132,7 +134,7 @@ def run_synth(args) -> int:
         out, args.n, preset=args.preset, seed=getattr(args, "seed", 0) or 0, meshes=meshes, workers=args.workers,
         splits=tuple(args.splits), noise=args.noise, missing=args.missing, progress=not getattr(args, "quiet", False),
         config=config, procedural=(True if args.with_procedural else None) if meshes else None,
-        bundled=False if args.no_bundled else None,
+        bundled=False if args.no_bundled else None, only_splits=args.only_split,
     )
     if not getattr(args, "quiet", False):
         print(f"wrote {len(rows)} pairs and {out / MANIFEST_NAME}")

@@ -251,6 +251,7 @@ def generate(
     config: Optional[SynthConfig] = None,
     procedural: Optional[bool] = None,
     bundled: Optional[bool] = None,
+    only_splits: Optional[Sequence[str]] = None,
 ) -> list[dict]:
     """Generate ``n`` synthetic 4DMatch-format pairs under ``out``; returns the manifest rows.
 
@@ -268,6 +269,9 @@ def generate(
         config: every other setting (:class:`SynthConfig`); ``noise``/``missing`` override it.
         procedural, bundled: include procedural creatures / pyvista's meshes (default: only
             without ``meshes``).
+        only_splits: write only the pairs of these splits (e.g. ``("val", "test")``); each file is
+            byte-for-byte the one a full run writes (shapes, splits and per-pair seeds are planned
+            over all ``n`` pairs first), so evaluation data needs no training split on disk.
 
     Raises:
         InputError: bad arguments or unreadable meshes.
@@ -285,6 +289,10 @@ def generate(
         raise InputError("--noise", f"must be >= 0 metres, got {noise}")
     if not 0 <= missing < 1:
         raise InputError("--missing", f"must be in [0, 1), got {missing}")
+    if only_splits is not None:
+        unknown = sorted(set(only_splits) - set(SPLITS))
+        if unknown or not only_splits:
+            raise InputError("--only-split", f"expected some of {', '.join(SPLITS)}, got {', '.join(unknown) or 'none'}")
     workers = max(1, int(workers))
     config = replace(config or SynthConfig(), noise=float(noise), missing=float(missing))
     out = Path(out)
@@ -306,7 +314,8 @@ def generate(
         k = counts[shape_idx]
         counts[shape_idx] += 1
         rel = f"{spec.split}/{spec.name}/cam1_{2 * k:04d}_cam2_{2 * k + 1:04d}.npz"
-        tasks.append(_Task(index, spec, rel, str(out), preset_obj.name, int(seed), config))
+        if only_splits is None or spec.split in only_splits:
+            tasks.append(_Task(index, spec, rel, str(out), preset_obj.name, int(seed), config))
 
     out.mkdir(parents=True, exist_ok=True)
     _remove_previous(out)
@@ -315,7 +324,7 @@ def generate(
     failed = [r for r in rows if "error" in r]
     done = [r for r in rows if "error" not in r]
     if failed:
-        warnings.warn(f"{len(failed)} of {n} pairs found no camera pose in the overlap range and were skipped")
+        warnings.warn(f"{len(failed)} of {len(tasks)} pairs found no camera pose in the overlap range and were skipped")
     used = {r["shape"] for r in rows}
     manifest = {
         "format": MANIFEST_FORMAT,
@@ -323,6 +332,7 @@ def generate(
         "overlap_range": list(preset_obj.overlap),
         "seed": int(seed),
         "n": n,
+        "only_splits": None if only_splits is None else sorted(only_splits),
         "splits": {name: [s.name for s in specs if s.split == name and s.name in used] for name in SPLITS},
         "shapes": [{"name": s.name, "split": s.split, "source": s.source} for s in specs if s.name in used],
         "config": _plain(config),

@@ -88,17 +88,18 @@ def test_default_preset_depends_on_correspondences():
     assert no_corr.diagnostics["preset"] == "reference_consecutive" and no_corr.num_levels == 9
     assert no_corr.diagnostics["loss_mode"] == "chamfer" and no_corr.diagnostics["fallback"] is None
     with_corr = backend.fit(pair, oracle_correspondences(pair.src, gt, torch.arange(50)))
-    assert with_corr.diagnostics["preset"] == "mixed" and with_corr.num_levels == 10
+    assert with_corr.diagnostics["preset"] == "robust" and with_corr.num_levels == 10
     assert with_corr.diagnostics["loss_mode"] == "mixed" and with_corr.diagnostics["num_landmarks"] == 50
 
 
 def test_empty_correspondences_fall_back_to_chamfer_and_record_it():
     pair, _ = small_pair()
     backend = NDPBackend({"max_iters": 3}, device="cpu", seed=0)
-    with pytest.warns(RuntimeWarning, match="falling back"):
+    with pytest.warns(RuntimeWarning, match="usable correspondence"):
         deformation = backend.fit(pair, Correspondences.empty(pair.src))
     diag = deformation.diagnostics
-    assert diag["fallback"] == "chamfer" and diag["loss_mode"] == "chamfer" and diag["num_landmarks"] == 0
+    assert diag["fallback"].startswith("chamfer") and diag["loss_mode"] == "chamfer" and diag["num_landmarks"] == 0
+    assert diag["preset"] == "reference_consecutive" and deformation.num_levels == 9
     assert all(np.isfinite(v) for v in diag["final_loss"])
     with torch.no_grad():
         assert torch.isfinite(deformation.warp(pair.src)).all()
@@ -172,3 +173,33 @@ def test_cactus_oracle_landmark_ndp():
     print(f"cactus oracle-landmark NDP: EPE {1000 * after:.2f} mm, iterations {result.iterations}")
     assert result.diagnostics["loss_mode"] == "landmark"
     assert after < 0.005, after
+
+
+def test_robust_fit_with_untrustworthy_matches_is_the_chamfer_only_fit():
+    """Every match wrong: the robust fit trusts too few of them and the result is exactly chamfer-only NDP."""
+    pair, gt = small_pair(300)
+    gen = torch.Generator().manual_seed(1)
+    idx = torch.arange(0, 300, 3)
+    wrong = Correspondences(idx, idx.clone(), pair.src[idx], torch.rand(len(idx), 3, generator=gen) * 2 - 1,
+                            torch.ones(len(idx)))
+    options = {"max_iters": 20}
+    with pytest.warns(RuntimeWarning, match="agree with the robust fit"):
+        fitted = NDPBackend(options, device="cpu", seed=0).fit(pair, wrong)
+    chamfer = NDPBackend(options, device="cpu", seed=0).fit(pair, None)
+    diag = fitted.diagnostics
+    assert diag["fallback"].startswith("chamfer: only") and diag["loss_mode"] == "chamfer"
+    assert diag["rejected_fit"]["landmarks_trusted"] < preset("robust").min_trusted_landmarks
+    with torch.no_grad():
+        assert torch.equal(fitted.warp(pair.src), chamfer.warp(pair.src))
+
+
+def test_robust_fit_with_clean_matches_keeps_them():
+    pair, gt = small_pair(300)
+    corr = oracle_correspondences(pair.src, gt, torch.arange(0, 300, 2))
+    fitted = NDPBackend({"max_iters": 60}, device="cpu", seed=0).fit(pair, corr)
+    diag = fitted.diagnostics
+    assert diag["fallback"] is None and diag["landmarks_trusted"] == 150
+    scales = diag["robust_scale"]
+    assert all(b <= a for a, b in zip(scales, scales[1:])) and scales[-1] == preset("robust").landmark_scale
+    with torch.no_grad():
+        assert float((fitted.warp(pair.src) - gt).norm(dim=1).mean()) < 0.005

@@ -150,3 +150,18 @@ def test_one_outlier_moves_the_robust_optimum_less():
         errors[kind] = float((t.detach() - torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64)).norm())
     assert errors["l2"] > 0.2  # 5√2/20 ≈ 0.35 at its optimum
     assert errors["geman_mcclure"] < 1e-3 and errors["truncated"] < 1e-3, errors
+
+
+def test_normalized_robust_penalties_closed_form():
+    r = torch.tensor([0.0, 0.01, 0.02, 0.05, 1.0], dtype=torch.float64)
+    s = 0.02
+    gm = landmark_penalty(r.square(), "geman_mcclure", s, normalize=True)
+    assert torch.allclose(gm, r.square() / (s * s + r.square()), rtol=0, atol=1e-15)
+    assert gm[2] == pytest.approx(0.5) and float(gm.max()) < 1.0
+    tr = landmark_penalty(r.square(), "truncated", s, normalize=True)
+    assert torch.allclose(tr, torch.tensor([0.0, 0.25, 1.0, 1.0, 1.0], dtype=torch.float64))
+    # normalizing is dividing by s^2; l2 is never rescaled
+    for kind in ("geman_mcclure", "truncated"):
+        assert torch.allclose(landmark_penalty(r.square(), kind, s, normalize=True) * s * s,
+                              landmark_penalty(r.square(), kind, s))
+    assert torch.equal(landmark_penalty(r.square(), "l2", s, normalize=True), r.square())

@@ -244,3 +244,30 @@ def test_fit_rejects_bad_inputs():
         opt.fit(good, good, src_landmarks=good)
     with pytest.raises(ValueError, match="same shape"):
         opt.fit(good, good, good[:3], good[:4])
+
+
+def test_annealed_robust_scale_follows_its_closed_form():
+    """s_0 = max(floor, adaptive x median residual at level 0), then s_i = max(floor, s_0 / 2^i)."""
+    src, gt, tgt = smooth_pair()
+    idx = torch.arange(0, 300, 2)
+    tgt_l = gt[idx] + 0.2  # every landmark 0.35 m off before the fit: a wide start
+    cfg = preset("robust", levels=7, max_iters=3, landmark_scale=0.02)
+    result = NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l)
+    centred = (src[idx] - src.mean(0)) - (tgt_l - tgt.mean(0))
+    s0 = max(0.02, 3.0 * float(centred.norm(dim=1).median()))
+    expected = [max(0.02, s0 * 0.5 ** i) for i in range(7)]
+    assert result.diagnostics["robust_scale"] == pytest.approx(expected, rel=1e-6)
+    assert expected[-1] == 0.02 and expected[0] > 0.5
+
+
+def test_annealing_rejects_outliers_that_a_fixed_wide_scale_follows():
+    src, gt, tgt = smooth_pair()
+    gen = torch.Generator().manual_seed(4)
+    idx = torch.randperm(300, generator=gen)[:150]
+    tgt_l = gt[idx].clone()
+    tgt_l[:120] = tgt_l[:120] + 0.4 * torch.nn.functional.normalize(torch.randn(120, 3, generator=gen), dim=1)  # 80 %
+    wide = preset("robust", max_iters=100, landmark_scale_decay=1.0, landmark_normalize=False)
+    annealed = preset("robust", max_iters=100)
+    errors = {name: epe(NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l).deformation, src, gt)
+              for name, cfg in (("wide", wide), ("annealed", annealed))}
+    assert errors["annealed"] < 0.5 * errors["wide"] and errors["annealed"] < 0.01, errors
