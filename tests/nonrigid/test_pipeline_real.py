@@ -11,6 +11,24 @@ from nonrigid.metrics import chamfer_l1
 
 
 @pytest.mark.slow
+def test_cactus_exact_matches_reach_lndp_precision_with_the_default_backend(testdata, tmp_path):
+    """Issue 9: the default pruner + back-end uses exact matches to LNDP precision (median over seeds <= 1.5 mm)."""
+    epes = []
+    for seed in (0, 1, 2):
+        out = tmp_path / f"gt{seed}"
+        code = main(["run", "--source", str(testdata / "cactus/cactus5.ply"), "--target",
+                     str(testdata / "cactus/cactus13.ply"), "--matcher", "gt", "--out", str(out), "--quiet",
+                     "--no-preview", "--seed", str(seed)])
+        assert code == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["diagnostics"]["prune"]["kept"] == report["diagnostics"]["prune"]["in"] == 2000
+        assert report["diagnostics"]["backend"]["fallback"] is None
+        assert report["diagnostics"]["backend"]["preset"] == "robust"
+        epes.append(report["metrics"]["EPE"])
+    assert sorted(epes)[1] <= 0.0015, epes
+
+
+@pytest.mark.slow
 def test_cactus_oracle_landmarks_below_5mm(testdata, tmp_path):
     out = tmp_path / "cactus_gt"
     code = main(["run", "--source", str(testdata / "cactus/cactus5.ply"), "--target",
