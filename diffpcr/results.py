@@ -464,9 +464,21 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
     if "path" in matcher:
         matcher["path"] = file_sha256(Path(matcher["path"]))[:16]
     return _key(kind="pipeline", dataset=dataset, pair=src.name, pair_sha=src.digest, matcher=matcher,
+                defaults=_defaults_digest(),
                 backend=spec.backend, pruner=run.opts.config["pruner"], seed=run.seed, device=str(run.device),
                 io=run.opts.config["io"],
                 eval=run.opts.config["eval"], version=run.version)
+
+
+def _defaults_digest() -> str:
+    """Changes whenever a code default that decides a pipeline row changes (NDP presets, pruner settings)."""
+    from ndp.config import PRESETS
+    from nonrigid.pipeline import DEFAULT_CONFIG
+    from nonrigid.pruners import ConsistencyConfig
+
+    text = json.dumps({"presets": PRESETS, "pruner": dataclasses.asdict(ConsistencyConfig()),
+                       "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list[PipelineRowSpec],

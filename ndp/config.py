@@ -85,6 +85,12 @@ class NDPConfig:
     max(landmark_scale, s_0 · decay^i), s_0 = max(landmark_scale, landmark_scale_adaptive · median residual at
     level 0). The coarse levels see a wide, nearly quadratic penalty; the fine levels a scale at the noise
     level (landmark_scale), where outliers no longer pull. 1: no annealing."""
+    landmark_noise_factor: float = 0.0
+    """If > 0, no level's robust scale is below this times the landmark_noise_quantile quantile of the landmark
+    residuals at that level's start: the annealing stops at the matches' own noise level (superpoint matches are
+    centimetres off even when right; exact ones are not) instead of squeezing noisy inliers out."""
+    landmark_noise_quantile: float = 0.3
+    """Quantile of landmark_noise_factor: a low one, so that up to 1 - q of wrong matches do not set the noise level."""
     landmark_normalize: bool = False
     """Divide the robust penalty by s² (Geman-McClure becomes r² / (s² + r²), in [0, 1)): as the scale anneals
     down, clean landmarks stay stiff against the chamfer term instead of fading with s²."""
@@ -116,6 +122,8 @@ class NDPConfig:
         for name in ("lr", "output_scale", "landmark_scale", "sqrt_eps", "rotation_eps"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
+        if not 0 < self.landmark_noise_quantile < 1 or self.landmark_noise_factor < 0:
+            bad("landmark_noise_quantile", "need 0 < landmark_noise_quantile < 1 and landmark_noise_factor >= 0")
         if not 0 < self.landmark_scale_decay <= 1:
             bad("landmark_scale_decay", f"must be in (0, 1], got {self.landmark_scale_decay}")
         if self.min_trusted_landmarks < 0:
@@ -175,13 +183,14 @@ PRESETS: dict[str, dict] = {
     },
     # The default with correspondences: mixed, with graduated non-convexity over the pyramid. The
     # Geman-McClure scale starts wide (3x the median residual) and halves per level down to the noise
-    # level; the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
+    # level (0.02 m, or 1.5x the 30th-percentile residual when the matches are noisier); the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
     # pulling; fewer than 8 landmarks that agree with the result -> chamfer-only refit. Chosen on the
     # synthetic validation split (docs/PRUNING.md).
     "robust": {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
-        "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
+        "landmark_scale_decay": 0.5, "landmark_noise_factor": 1.5, "landmark_noise_quantile": 0.3,
+        "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0,
     },
 }

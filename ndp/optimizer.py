@@ -296,12 +296,16 @@ class NDPOptimizer:
         cfg = self.cfg
         if cfg.landmark_loss == "l2":
             return cfg.landmark_scale
+        residuals = (src_l - tgt_l).square().sum(1).sqrt()  # (K,) at this level's start
+        floor = cfg.landmark_scale
+        if cfg.landmark_noise_factor > 0 and residuals.numel():
+            noise = float(residuals.quantile(cfg.landmark_noise_quantile))
+            floor = max(floor, cfg.landmark_noise_factor * noise)
         if cfg.landmark_scale_decay < 1 and level_idx > 0:
-            return max(cfg.landmark_scale, previous[-1] * cfg.landmark_scale_decay)
+            return max(floor, previous[-1] * cfg.landmark_scale_decay)
         if cfg.landmark_scale_adaptive <= 0:
-            return cfg.landmark_scale
-        median = float((src_l - tgt_l).square().sum(1).sqrt().median())
-        return max(cfg.landmark_scale, cfg.landmark_scale_adaptive * median)
+            return floor
+        return max(floor, cfg.landmark_scale_adaptive * float(residuals.median()))
 
     def _landmarks(self, src_l, tgt_l, weights, device, dtype):
         if (src_l is None) != (tgt_l is None):

@@ -32,6 +32,8 @@ landmark_loss: l2         # l2 | geman_mcclure | truncated
 landmark_scale: 0.05
 landmark_scale_adaptive: 0.0
 landmark_scale_decay: 1.0   # 1: no annealing of the robust scale over the levels
+landmark_noise_factor: 0.0  # 0: the robust scale never follows the residuals' own noise level
+landmark_noise_quantile: 0.3
 landmark_normalize: false
 min_trusted_landmarks: 0    # 0: never refit chamfer-only after a robust fit
 trust_factor: 2.0

@@ -251,7 +251,7 @@ def test_annealed_robust_scale_follows_its_closed_form():
     src, gt, tgt = smooth_pair()
     idx = torch.arange(0, 300, 2)
     tgt_l = gt[idx] + 0.2  # every landmark 0.35 m off before the fit: a wide start
-    cfg = preset("robust", levels=7, max_iters=3, landmark_scale=0.02)
+    cfg = preset("robust", levels=7, max_iters=3, landmark_scale=0.02, landmark_noise_factor=0.0)
     result = NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l)
     centred = (src[idx] - src.mean(0)) - (tgt_l - tgt.mean(0))
     s0 = max(0.02, 3.0 * float(centred.norm(dim=1).median()))
@@ -271,3 +271,16 @@ def test_annealing_rejects_outliers_that_a_fixed_wide_scale_follows():
     errors = {name: epe(NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l).deformation, src, gt)
               for name, cfg in (("wide", wide), ("annealed", annealed))}
     assert errors["annealed"] < 0.5 * errors["wide"] and errors["annealed"] < 0.01, errors
+
+
+def test_noise_floor_keeps_the_scale_at_the_residuals_noise_level():
+    """With landmark_noise_factor, no level's scale goes below factor x the q-quantile residual at its start."""
+    src, gt, tgt = smooth_pair()
+    idx = torch.arange(0, 300, 2)
+    gen = torch.Generator().manual_seed(5)
+    tgt_l = gt[idx] + 0.06 * torch.nn.functional.normalize(torch.randn(len(idx), 3, generator=gen), dim=1)
+    cfg = preset("robust", levels=6, max_iters=3)  # every match 6 cm off: the noise level is 6 cm, not 2 cm
+    scales = NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l).diagnostics["robust_scale"]
+    assert min(scales) > 1.5 * 0.05, scales  # the 30th-percentile residual stays near 6 cm in 3 steps per level
+    exact = NDPOptimizer(cfg).fit(src, tgt, src[idx], gt[idx]).diagnostics["robust_scale"]
+    assert exact[-1] < min(scales)
