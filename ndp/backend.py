@@ -12,6 +12,7 @@ from typing import Optional
 
 import torch
 
+from nonrigid.errors import NumericalError
 from nonrigid.types import Correspondences, PointCloudPair
 
 from .config import NDPConfig
@@ -80,6 +81,11 @@ class NDPBackend:
         result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+        if result.diagnostics.get("non_finite_levels"):
+            # the optimiser keeps the last finite parameters; the pipeline stops the pair instead of
+            # returning a deformation whose fit silently ended early
+            raise NumericalError("deform", f"NDP loss became non-finite at pyramid level(s) "
+                                           f"{result.diagnostics['non_finite_levels']}")
         deformation = result.deformation
         diagnostics = dict(result.diagnostics)
         diagnostics.update(

@@ -13,7 +13,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, NumericalError
 
 __all__ = ["main", "build_parser"]
 
@@ -246,7 +246,7 @@ def cmd_warp(args) -> int:
     try:
         deformation = load_deformation(path, map_location=args.device or "cpu")
     except (ValueError, RuntimeError, EOFError, OSError) as exc:
-        raise InputError(path, f"not a readable deformation ({str(exc).splitlines()[0]})") from None
+        raise InputError(path, f"not a readable deformation ({(str(exc).splitlines() or [''])[0]})") from None
     geometry = read_geometry(args.input)
     output = Path(args.output) if args.output else Path(args.out or "out/warp") / f"warped_{Path(args.input).name}"
     ensure_writable_dir(output.parent)
@@ -284,6 +284,11 @@ def _run_report(name: str, args) -> int:
     return int(report(args) or 0)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line for the user (``warning: ...``), without Python's source line."""
+    print(f"warning: {message}", file=file or sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -291,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s: %(message)s")
     if getattr(args, "quiet", False):
         warnings.simplefilter("ignore")
+    elif not debug:
+        warnings.showwarning = _show_warning
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
@@ -298,6 +305,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except NumericalError as exc:
+        if debug:
+            raise
+        print(f"error: {exc} (a numerical failure; rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -25,7 +25,7 @@ reading back with ``trimesh.load(path, process=False)``):
 .stl    mesh only: a binary triangle soup. **Vertex order and sharing are lost** (every triangle
         stores its own three corners; readers merge them in their own order); no UVs.
 .xyz    points: ``x y z`` text lines, 9 significant digits. A mesh's faces are dropped.
-.pcd    points: binary PCD through Open3D (float32 on disk). A mesh's faces are dropped.
+.pcd    points: binary PCD (float32 on disk; nonrigid.pointfiles, no Open3D). A mesh's faces are dropped.
 .npy    points: (V, 3) float32. A mesh's faces are dropped.
 ======  =====================================================================================
 """
@@ -43,6 +43,7 @@ import numpy as np
 
 from .errors import InputError
 from .fsutil import atomic_path
+from .pointfiles import write_pcd
 from .types import Correspondences, MeshData
 
 __all__ = [
@@ -221,13 +222,8 @@ def _write_with_trimesh(path: Path, ext: str, verts, faces, uv, mesh) -> None:
 
 
 def _write_pcd(path: Path, verts: np.ndarray) -> None:
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
     with atomic_path(path) as tmp:
-        # Open3D picks the format from the name: the temporary name keeps the .pcd suffix.
-        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
-            raise OSError(f"Open3D could not write {path}")
+        write_pcd(tmp, verts)  # numpy only: writing a cloud needs no system library
 
 
 def _write_obj(path: Path, verts, faces, uv, mesh) -> None:

@@ -19,8 +19,9 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .errors import InputError
+from .errors import InputError, InputWarning, collect_warnings
 from .fsutil import atomic_path
+from .pointfiles import check_mesh_header, read_pcd
 from .types import Correspondences, MeshData, PointCloudPair
 
 __all__ = [
@@ -34,6 +35,7 @@ __all__ = [
     "save_4dmatch_npz",
     "read_lepard_matches",
     "pair_seed",
+    "check_geometry",
 ]
 
 MESH_EXTS = (".ply", ".obj", ".off", ".stl")
@@ -65,6 +67,17 @@ def _check_file(path: Path) -> None:
         raise InputError(path, "file is empty")
 
 
+#: Larger coordinates are refused: no capture is that big in metres, and float32 squared distances
+#: (kNN, chamfer) overflow near 1.8e19, so such values would turn into inf deep inside a stage.
+MAX_ABS_COORDINATE = 1e9
+#: A cloud whose RMS spread is below this (metres), or below ``COINCIDENT_RELATIVE`` × its largest
+#: coordinate (float32 cannot tell its points apart then), is one point: no deformation is defined.
+MIN_SPREAD = 1e-9
+COINCIDENT_RELATIVE = 1e-6
+#: A principal spread below this share of the largest one counts as flat (collinear or planar).
+FLAT_RELATIVE = 1e-6
+
+
 def _clean_points(path: Path, points: np.ndarray, faces: Optional[np.ndarray] = None):
     """Validate an (N, 3) array: drop a few non-finite rows with a warning, refuse many or too few."""
     points = np.asarray(points)
@@ -72,6 +85,8 @@ def _clean_points(path: Path, points: np.ndarray, faces: Optional[np.ndarray] = 
         raise InputError(path, f"expected (N, 3) coordinates, got shape {points.shape}")
     if points.shape[0] == 0:
         raise InputError(path, "contains no points")
+    if np.iscomplexobj(points):
+        raise InputError(path, f"coordinates are complex numbers (dtype {points.dtype}); expected real x y z")
     if not np.issubdtype(points.dtype, np.number):
         raise InputError(path, f"coordinates are not numbers (dtype {points.dtype})")
     finite = np.isfinite(points).all(axis=1)
@@ -81,16 +96,42 @@ def _clean_points(path: Path, points: np.ndarray, faces: Optional[np.ndarray] = 
             raise InputError(path, f"{num_bad} of {points.shape[0]} points have NaN or infinite coordinates")
         if faces is not None and faces.size:
             raise InputError(path, f"{num_bad} mesh vertices have NaN or infinite coordinates")
-        warnings.warn(f"{path}: dropped {num_bad} of {points.shape[0]} points with NaN or infinite coordinates")
+        warnings.warn(f"{path}: dropped {num_bad} of {points.shape[0]} points with NaN or infinite coordinates",
+                      InputWarning, stacklevel=2)
         points = points[finite]
     if points.shape[0] < MIN_POINTS:
         raise InputError(path, f"only {points.shape[0]} points; at least {MIN_POINTS} are needed")
+    check_geometry(path, points)
     return points.astype(np.float32, copy=False)
+
+
+def check_geometry(path: object, points: np.ndarray, label: str = "") -> None:
+    """Refuse coordinates that are too large or all in one place; warn when the points are collinear or planar.
+
+    ``points``: (N, 3) finite numbers. ``label`` names the array inside the file (e.g. ``s_pc``).
+    """
+    what = f"{label} " if label else ""
+    largest = float(np.abs(points).max())
+    if largest > MAX_ABS_COORDINATE:
+        raise InputError(path, f"{what}coordinates reach {largest:.3g}, beyond the limit of {MAX_ABS_COORDINATE:.0e} "
+                               "in magnitude (metres expected; corrupted values or wrong units?)")
+    centred = points.astype(np.float64) - points.astype(np.float64).mean(axis=0)
+    spreads = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(points))  # RMS spread per principal axis
+    if spreads[0] <= max(MIN_SPREAD, COINCIDENT_RELATIVE * largest):
+        raise InputError(path, f"{what}all {len(points)} points lie within {spreads[0]:.3g} m of one another: "
+                               "no deformation is defined for a single point")
+    if spreads[1] <= FLAT_RELATIVE * spreads[0]:
+        warnings.warn(f"{path}: {what}points are collinear: the deformation away from their line is not "
+                      "constrained by them", InputWarning, stacklevel=3)
+    elif spreads[2] <= FLAT_RELATIVE * spreads[0]:
+        warnings.warn(f"{path}: {what}points are planar: the deformation normal to their plane is not "
+                      "constrained by them", InputWarning, stacklevel=3)
 
 
 def _read_mesh(path: Path) -> LoadedGeometry:
     import trimesh
 
+    declared = check_mesh_header(path).counts
     try:
         loaded = trimesh.load(str(path), process=False, force=None)
     except Exception as exc:  # trimesh raises many types for malformed files
@@ -106,6 +147,11 @@ def _read_mesh(path: Path) -> LoadedGeometry:
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     if vertices.size == 0:
         raise InputError(path, "mesh has no vertices")
+    # a reader that stops early (a truncated file) must not silently drop part of the mesh
+    for element, got in (("vertex", len(vertices)), ("face", len(faces))):
+        if element in declared and got < declared[element]:
+            raise InputError(path, f"truncated or corrupted: the header declares {declared[element]} {element} "
+                                   f"elements but only {got} could be read")
     points = _clean_points(path, vertices, faces)
     if faces.size == 0:
         return LoadedGeometry(points)
@@ -134,7 +180,7 @@ def _read_points(path: Path) -> LoadedGeometry:
         except Exception as exc:
             raise InputError(path, f"not a valid .npy array ({exc})") from None
         return LoadedGeometry(_clean_points(path, arr))
-    if ext == ".txt":
+    if ext in (".txt", ".xyz"):  # .xyz is the same: one "x y z [more columns]" line per point
         try:
             arr = np.loadtxt(path, ndmin=2)
         except Exception as exc:
@@ -142,18 +188,12 @@ def _read_points(path: Path) -> LoadedGeometry:
         if arr.shape[1] < 3:
             raise InputError(path, f"expected at least 3 columns (x y z), got {arr.shape[1]}")
         return LoadedGeometry(_clean_points(path, arr[:, :3]))
-    # .pcd / .xyz through Open3D
-    import open3d as o3d
-
-    cloud = o3d.io.read_point_cloud(str(path))
-    arr = np.asarray(cloud.points)
-    if arr.size == 0:
-        raise InputError(path, "contains no points (or is not a valid point cloud file)")
-    return LoadedGeometry(_clean_points(path, arr))
+    # .pcd: a numpy reader (nonrigid.pointfiles), no system library needed
+    return LoadedGeometry(_clean_points(path, read_pcd(path)))
 
 
 def read_geometry(path: str | os.PathLike) -> LoadedGeometry:
-    """Read one mesh or point cloud: .ply .obj .off .stl (trimesh), .pcd .xyz (Open3D), .npy, .txt."""
+    """Read one mesh or point cloud: .ply .obj .off .stl (trimesh), .pcd .xyz .npy .txt (numpy)."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in MESH_EXTS + POINT_EXTS:
@@ -178,10 +218,24 @@ def _open_npz(path: Path):
         raise InputError(path, f"not a valid .npz file ({exc})") from None
 
 
-def _npz_array(path: Path, data, key: str) -> np.ndarray:
+def _npz_array(path: Path, data, key: str, shape: tuple | None = None) -> np.ndarray:
+    """``data[key]`` as a real numeric array (reshaped to ``shape`` when given); InputError otherwise."""
     if key not in data:
         raise InputError(path, f"missing required key {key!r} (has: {', '.join(sorted(data.keys()))})")
-    return np.asarray(data[key])
+    try:
+        arr = np.asarray(data[key])
+    except Exception as exc:  # object arrays (pickles), a corrupted member, ...
+        raise InputError(path, f"{key!r} cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+    if np.iscomplexobj(arr):
+        raise InputError(path, f"{key!r} holds complex numbers (dtype {arr.dtype}); expected real values")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise InputError(path, f"{key!r} is not numeric (dtype {arr.dtype})")
+    if shape is not None:
+        try:
+            arr = arr.reshape(shape)
+        except ValueError:
+            raise InputError(path, f"{key!r} has shape {arr.shape}; expected {shape}") from None
+    return arr
 
 
 def load_4dmatch_npz(
@@ -191,17 +245,25 @@ def load_4dmatch_npz(
 
     Clouds above ``max_points`` are randomly subsampled, seeded from the pair's name; the
     source's ``s2t_flow`` uses the same indices (the reference forgets it), ``correspondences``
-    are remapped to the kept points and ``metric_index`` likewise.
+    are remapped to the kept points and ``metric_index`` likewise. Warnings about the input
+    (degenerate geometry) are issued and also kept in ``meta['warnings']``.
     """
-    path = Path(path)
+    caught: list[str] = []
+    with collect_warnings(caught):
+        pair = _load_4dmatch_npz(Path(path), max_points, seed, name)
+    pair.meta["warnings"] = caught
+    return pair
+
+
+def _load_4dmatch_npz(path: Path, max_points: int | None, seed: int, name: str | None) -> PointCloudPair:
     data, keys = _open_npz(path)
     with data:
         arrays = {k: _npz_array(path, data, k) for k in FOURDMATCH_REQUIRED}
-        corr = np.asarray(data["correspondences"]).reshape(-1, 2).astype(np.int64) if "correspondences" in keys else None
-        metric_index = np.asarray(data["metric_index"]).reshape(-1).astype(np.int64) if "metric_index" in keys else None
-        overlap = float(np.asarray(data["s_overlap_rate"])) if "s_overlap_rate" in keys else None
+        corr = _npz_array(path, data, "correspondences", (-1, 2)).astype(np.int64) if "correspondences" in keys else None
+        metric_index = _npz_array(path, data, "metric_index", (-1,)).astype(np.int64) if "metric_index" in keys else None
+        overlap = float(_npz_array(path, data, "s_overlap_rate", (1,))[0]) if "s_overlap_rate" in keys else None
         # converted captures without scene flow say so (nonrigid.convert): no ground truth then
-        has_gt_flow = bool(np.asarray(data["has_gt_flow"])) if "has_gt_flow" in keys else True
+        has_gt_flow = bool(_npz_array(path, data, "has_gt_flow", (1,))[0]) if "has_gt_flow" in keys else True
     src = np.asarray(arrays["s_pc"], dtype=np.float64)
     tgt = np.asarray(arrays["t_pc"], dtype=np.float64)
     flow = np.asarray(arrays["s2t_flow"], dtype=np.float64)
@@ -220,8 +282,11 @@ def load_4dmatch_npz(
             raise InputError(path, f"{label} has only {pts.shape[0]} points; at least {MIN_POINTS} are needed")
         if not np.isfinite(pts).all():
             raise InputError(path, f"{label} has NaN or infinite coordinates")
+        check_geometry(path, pts, label)
     if not np.isfinite(flow).all():
         raise InputError(path, "s2t_flow has NaN or infinite values")
+    if np.abs(flow).max(initial=0.0) > MAX_ABS_COORDINATE:
+        raise InputError(path, f"s2t_flow reaches {np.abs(flow).max():.3g}, beyond {MAX_ABS_COORDINATE:.0e}")
     if corr is not None and corr.size and (corr.min() < 0 or corr[:, 0].max() >= len(src) or corr[:, 1].max() >= len(tgt)):
         raise InputError(path, "correspondences index points that do not exist")
     if metric_index is not None and metric_index.size and (metric_index.min() < 0 or metric_index.max() >= len(src)):
@@ -333,11 +398,16 @@ def read_lepard_matches(path: str | os.PathLike, like: torch.Tensor | None = Non
         for key in ("src_pcd", "tgt_pcd", "match"):
             if key not in keys:
                 raise InputError(path, f"missing required key {key!r} of a Lepard match export")
-        src_nodes = np.asarray(data["src_pcd"]).reshape(-1, 3)
-        tgt_nodes = np.asarray(data["tgt_pcd"]).reshape(-1, 3)
-        match = np.asarray(data["match"]).astype(np.int64)
-        conf = np.asarray(data["conf"], dtype=np.float32).reshape(-1) if "conf" in keys else None
-        ir_mask = np.asarray(data["ir_mask"]).astype(bool).reshape(-1) if "ir_mask" in keys else None
+        src_nodes = _npz_array(path, data, "src_pcd", (-1, 3)).astype(np.float64)
+        tgt_nodes = _npz_array(path, data, "tgt_pcd", (-1, 3)).astype(np.float64)
+        match = _npz_array(path, data, "match")
+        conf = _npz_array(path, data, "conf", (-1,)).astype(np.float32) if "conf" in keys else None
+        ir_mask = _npz_array(path, data, "ir_mask", (-1,)).astype(bool) if "ir_mask" in keys else None
+    if not (np.isfinite(src_nodes).all() and np.isfinite(tgt_nodes).all()):
+        raise InputError(path, "'src_pcd' or 'tgt_pcd' has NaN or infinite coordinates")
+    if np.issubdtype(match.dtype, np.floating) and not (np.isfinite(match).all() and (match == np.round(match)).all()):
+        raise InputError(path, "'match' holds values that are not whole indices")
+    match = match.astype(np.int64)
     if match.ndim != 2 or match.shape[1] not in (2, 3):
         raise InputError(path, f"'match' must be (K, 3) rows (batch, src_idx, tgt_idx), got {match.shape}")
     si, ti = (match[:, 1], match[:, 2]) if match.shape[1] == 3 else (match[:, 0], match[:, 1])
@@ -347,6 +417,8 @@ def read_lepard_matches(path: str | os.PathLike, like: torch.Tensor | None = Non
         conf = np.ones(len(match), dtype=np.float32)
     elif conf.shape[0] != len(match):
         raise InputError(path, f"'conf' has {conf.shape[0]} entries for {len(match)} matches")
+    elif not np.isfinite(conf).all():
+        raise InputError(path, "'conf' has NaN or infinite values")
     dtype = like.dtype if like is not None else torch.float32
     device = like.device if like is not None else None
     meta = {"source": str(path), "num_src_nodes": len(src_nodes), "num_tgt_nodes": len(tgt_nodes)}
@@ -390,7 +462,9 @@ def load_pair(
     if Path(source).suffix.lower() == ".npz" or Path(target).suffix.lower() == ".npz":
         raise InputError(source if Path(source).suffix.lower() == ".npz" else target,
                          "a 4DMatch .npz holds a whole pair: pass it with --pair")
-    src_geo, tgt_geo = read_geometry(source), read_geometry(target)
+    caught: list[str] = []
+    with collect_warnings(caught):
+        src_geo, tgt_geo = read_geometry(source), read_geometry(target)
     same_topology = (
         src_geo.mesh is not None and tgt_geo.mesh is not None
         and src_geo.points.shape == tgt_geo.points.shape
@@ -401,7 +475,7 @@ def load_pair(
         raise InputError(target, f"io.gt=index needs equal point counts, got {len(src_geo.points)} and {len(tgt_geo.points)}")
     src = torch.as_tensor(src_geo.points)
     tgt = torch.as_tensor(tgt_geo.points)
-    meta = {"source": str(source), "target": str(target), "gt": "index" if index_gt else "none"}
+    meta = {"source": str(source), "target": str(target), "gt": "index" if index_gt else "none", "warnings": caught}
     flow = (tgt - src) if index_gt else None
     return PointCloudPair(
         src=src, tgt=tgt, name=f"{Path(source).name}->{Path(target).name}",

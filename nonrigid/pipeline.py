@@ -33,7 +33,7 @@ import torch
 
 from . import __version__
 from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
-from .errors import InputError
+from .errors import InputError, NumericalError, collect_warnings
 from .fsutil import write_json
 from .io import load_pair, pair_seed
 from .registry import build_backend, build_matcher
@@ -168,7 +168,19 @@ class Pipeline:
                          gt=self.io_cfg.gt)
 
     def run(self, pair: PointCloudPair, seed: int | None = None) -> RegistrationResult:
-        """match → deform → interpolate → evaluate. ``seed`` defaults to the config's seed."""
+        """match → deform → interpolate → evaluate. ``seed`` defaults to the config's seed.
+
+        ``diagnostics['warnings']`` lists the warnings for the user: the input's (``pair.meta``) and
+        those the stages issued. A stage whose values turn non-finite raises
+        :class:`~nonrigid.errors.NumericalError` naming it; nothing non-finite travels on.
+        """
+        caught: list[str] = list(pair.meta.get("warnings", []))
+        with collect_warnings(caught):
+            result = self._run_stages(pair, seed)
+        result.diagnostics["warnings"] = caught
+        return result
+
+    def _run_stages(self, pair: PointCloudPair, seed: int | None = None) -> RegistrationResult:
         seed = self.config["seed"] if seed is None else seed
         torch.manual_seed(seed)
         pair = pair.to(self.device)
@@ -180,6 +192,7 @@ class Pipeline:
             corr = self.matcher.match(pair)
         _sync(self.device)
         timings["match"] = time.perf_counter() - t0
+        _check_finite_correspondences(corr)
         uses_matches = getattr(self.matcher, "produces_matches", True)
         diagnostics["num_correspondences"] = len(corr)
 
@@ -196,7 +209,7 @@ class Pipeline:
         _sync(self.device)
         timings["interpolate"] = time.perf_counter() - t0
         if not torch.isfinite(flow).all():
-            raise RuntimeError(f"{pair.name}: the fitted deformation produced non-finite flow")
+            raise NumericalError("interpolate", f"{pair.name}: the fitted deformation produced non-finite flow")
 
         t0 = time.perf_counter()
         metrics = evaluate(pair, flow, corr if uses_matches else None, self.eval_cfg)
@@ -207,6 +220,15 @@ class Pipeline:
         diagnostics["chamfer_after"] = float(chamfer_l1(pair.src + flow, pair.tgt))
         return RegistrationResult(pair=pair, correspondences=corr, deformation=deformation, flow=flow,
                                   metrics=metrics, timings=timings, diagnostics=diagnostics)
+
+
+def _check_finite_correspondences(corr: Correspondences) -> None:
+    """NumericalError (stage 'match') when a matcher returned NaN or infinite points or confidences."""
+    for label, values in (("confidence", corr.confidence), ("source points", corr.src_points),
+                          ("target points", corr.tgt_points)):
+        if values.numel() and not bool(torch.isfinite(values).all()):
+            num_bad = int((~torch.isfinite(values.reshape(len(values), -1))).any(1).sum())
+            raise NumericalError("match", f"the matcher returned {num_bad} correspondence(s) with non-finite {label}")
 
 
 def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspondences],

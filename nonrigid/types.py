@@ -234,27 +234,48 @@ def _plain(obj: Any) -> Any:
     return str(obj)
 
 
+def _deformation_packages() -> set[str]:
+    """Top-level packages a saved deformation's class may come from: this project's and the back-end plugins'."""
+    from importlib import metadata
+
+    packages = {"nonrigid", "ndp", "diffpcr"}
+    for ep in metadata.entry_points(group="nonrigid.backends"):
+        packages.add(ep.value.split(":")[0].split(".")[0])
+    return packages
+
+
 def load_deformation(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Deformation:
     """Rebuild a saved :class:`Deformation` without re-running the code that fitted it.
 
     Raises:
         ValueError: the file is not a saved deformation, or names a class that is not one.
     """
-    payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    try:
+        payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    except Exception as exc:  # not a zip/pickle, a pickle of arbitrary objects, a truncated file, ...
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"not a saved deformation ({type(exc).__name__}: {first[:200]})") from None
     if not isinstance(payload, dict) or "class" not in payload or "state_dict" not in payload:
         raise ValueError("not a saved deformation (missing 'class' or 'state_dict')")
     module_name, _, qualname = str(payload["class"]).partition(":")
+    if module_name.split(".")[0] not in _deformation_packages():
+        # importing an arbitrary module named by a file would run that module's code
+        raise ValueError(f"saved deformation names a class outside the installed back-ends: {payload['class']!r}")
     try:
         obj: Any = importlib.import_module(module_name)
         for part in qualname.split("."):
             obj = getattr(obj, part)
-    except (ImportError, AttributeError) as exc:
+    except (ImportError, AttributeError, ValueError) as exc:
         raise ValueError(f"saved deformation names an unknown class {payload['class']!r}") from exc
     if not (isinstance(obj, type) and issubclass(obj, Deformation)):
         raise ValueError(f"{payload['class']!r} is not a Deformation")
-    deformation = obj(**payload.get("init_kwargs", {}))
-    deformation.load_state_dict(payload["state_dict"])
-    deformation.diagnostics = dict(payload.get("diagnostics", {}))
+    try:
+        deformation = obj(**dict(payload.get("init_kwargs") or {}))
+        deformation.load_state_dict(payload["state_dict"])
+        deformation.diagnostics = dict(payload.get("diagnostics") or {})
+    except Exception as exc:  # wrong arguments or tensors for that class: another model's checkpoint
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"does not fit a {qualname} ({type(exc).__name__}: {first[:200]})") from None
     return deformation.to(map_location)
 
 

@@ -11,6 +11,7 @@ import trimesh
 
 from nonrigid.errors import InputError
 from nonrigid.export import write_correspondences, write_flow, write_geometry
+from nonrigid.pointfiles import read_pcd
 from nonrigid.types import Correspondences, MeshData
 
 F32 = dict(rtol=0, atol=2e-6)  # what a float32 round trip of coordinates of size ~3 allows
@@ -164,9 +165,7 @@ def test_point_round_trip(tmp_path, ext):
     elif ext == ".xyz":
         back = np.loadtxt(out)
     elif ext == ".pcd":
-        import open3d as o3d
-
-        back = np.asarray(o3d.io.read_point_cloud(str(out)).points)
+        back = read_pcd(out)
     else:
         loaded = _load(out)
         assert isinstance(loaded, trimesh.PointCloud), type(loaded)
@@ -243,8 +242,9 @@ def _fail_after_partial_write():
 
 
 def test_failed_writers_leave_existing_file_untouched(tmp_path, monkeypatch, uv_mesh):
-    import open3d as o3d
     from trimesh.exchange import ply
+
+    from nonrigid import export
 
     verts, faces, uv, _, _ = uv_mesh
     originals = {}
@@ -265,8 +265,12 @@ def test_failed_writers_leave_existing_file_untouched(tmp_path, monkeypatch, uv_
     with pytest.raises(OSError, match="simulated"):
         write_geometry(tmp_path / "m.obj", verts, MeshData(faces=faces, uv=uv))
 
-    monkeypatch.setattr(o3d.io, "write_point_cloud", lambda path, *a, **k: Path(path).write_text("junk") and False)
-    with pytest.raises(OSError, match="Open3D could not write"):
+    def broken_pcd(path, points):
+        Path(path).write_text("junk")
+        raise OSError("pcd writer crashed (simulated)")
+
+    monkeypatch.setattr(export, "write_pcd", broken_pcd)
+    with pytest.raises(OSError, match="simulated"):
         write_geometry(tmp_path / "p.pcd", verts, None)
 
     assert {p.name: p.read_text() for p in tmp_path.iterdir()} == originals, "a file was damaged or left behind"

@@ -32,17 +32,16 @@ def test_mesh_formats_keep_vertex_order(tmp_path, mesh, ext):
 
 @pytest.mark.parametrize("ext", [".pcd", ".xyz", ".npy", ".txt"])
 def test_point_formats(tmp_path, ext):
-    import open3d as o3d
+    from nonrigid.pointfiles import write_pcd
 
     pts = np.random.default_rng(1).normal(size=(50, 3))
     path = tmp_path / f"p{ext}"
     if ext == ".npy":
         np.save(path, pts)
-    elif ext == ".txt":
+    elif ext in (".txt", ".xyz"):
         np.savetxt(path, np.hstack([pts, np.ones((50, 1))]))  # extra columns are ignored
     else:
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        o3d.io.write_point_cloud(str(path), cloud)
+        write_pcd(path, pts)
     geo = read_geometry(path)
     assert geo.mesh is None
     np.testing.assert_allclose(geo.points, pts, atol=1e-5)
