@@ -40,3 +40,16 @@ def make_pair_npz(path: Path, n: int = 400, seed: int = 0, amplitude: float = 0.
     metric_index = np.sort(order[: num_vis // 2])
     return save_4dmatch_npz(path, s_pc=src, t_pc=tgt, s2t_flow=flow, rot=rot, trans=trans,
                             correspondences=corr, metric_index=metric_index, s_overlap_rate=visible)
+
+
+def open3d_or_skip():
+    """The open3d module, or skip the test with the reason (and the system package to install)."""
+    import pytest
+
+    from nonrigid.errors import InputError
+    from nonrigid.synth.render import require_open3d
+
+    try:
+        return require_open3d()
+    except InputError as exc:
+        pytest.skip(str(exc))

@@ -26,6 +26,7 @@ import numpy as np
 from ..errors import InputError
 from .pair import SynthFailure, make_pair, rigid_fit_residual
 from .presets import SynthConfig, get_preset
+from .render import require_open3d
 from .shapes import CREATURE_KINDS, Shape, bundled_mesh_paths, expand_mesh_inputs, load_mesh_shape, make_creature
 
 __all__ = ["SPLITS", "ShapeSpec", "plan_shapes", "assign_splits", "build_shape", "generate", "MANIFEST_NAME"]
@@ -290,6 +291,7 @@ def generate(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "exists and is not a folder")
+    require_open3d()  # here, not in a worker process, so that a missing system library is one clear line
 
     specs = assign_splits(
         plan_shapes(n, seed, meshes, procedural=procedural, bundled=bundled, pairs_per_shape=config.pairs_per_shape),

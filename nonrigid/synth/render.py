@@ -17,7 +17,10 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = [
+    "require_open3d",
     "IMAGE_WIDTH",
     "IMAGE_HEIGHT",
     "FOCAL",
@@ -48,6 +51,22 @@ FOCAL = 443.6769409179687500
 def default_intrinsics() -> np.ndarray:
     """(3, 3) float64: fx = fy = 443.68, cx = 256, cy = 250 (the 4DMatch camera)."""
     return np.array([[FOCAL, 0.0, 256.0], [0.0, FOCAL, 250.0], [0.0, 0.0, 1.0]])
+
+
+def require_open3d():
+    """The ``open3d`` module, or InputError naming the system package to install when it cannot load.
+
+    Open3D's wheel links ``libusb-1.0`` (and ``libgomp``), which a minimal Linux image lacks; only
+    ray casting (``synth``, ``convert meshes --views``) needs it.
+    """
+    try:
+        import open3d
+    except (ImportError, OSError) as exc:
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise InputError("open3d", f"cannot be loaded ({reason}); ray casting needs it: install the system "
+                                   "libraries with `sh scripts/setup_system.sh` (Debian/Ubuntu: "
+                                   "apt-get install libusb-1.0-0 libgomp1), or `pip install open3d`") from None
+    return open3d
 
 
 @dataclass(frozen=True)
@@ -144,7 +163,7 @@ def raycast(vertices: np.ndarray, faces: np.ndarray, camera: Camera, nthreads: i
         camera: the viewing camera.
         nthreads: Open3D worker threads (0 = all cores; 1 inside a process pool).
     """
-    import open3d as o3d
+    o3d = require_open3d()
 
     vertices = np.asarray(vertices)
     faces = np.asarray(faces)

@@ -22,6 +22,7 @@ from nonrigid.convert import (
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz, read_lepard_matches
 from nonrigid.synth import render as R
+from tests.helpers import open3d_or_skip
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +142,7 @@ def test_depth_png_round_trip_and_flow_exr(rendered_pair, tmp_path):
         warped = (s_pc + flow) @ rot.T + trans
         assert 0.45 <= float(data["s_overlap_rate"]) <= 1.0
     # with millimetre depth the warped points sit within half a millimetre of the target mesh
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     mesh_cam = R.transform_points(pair.tgt_view.camera.T_cam_world, posed.tgt_vertices)
     scene = o3d.t.geometry.RaycastingScene()
@@ -292,7 +293,7 @@ def test_cactus_full_shape_and_views(testdata, tmp_path):
     assert 0.45 <= pair.meta["overlap"] < 0.92
     with np.load(views) as data:
         T_cam_world = np.linalg.inv(data["T_world_tgtcam"])
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     mesh_cam = R.transform_points(T_cam_world, vb)
     faces = np.asarray(trimesh.load(b, process=False).faces)

@@ -24,6 +24,7 @@ from nonrigid.metrics import (
     rmse_criterion,
 )
 from nonrigid.ops import axis_angle_to_matrix, make_transform, ransac_rigid
+from tests.helpers import open3d_or_skip
 
 F64 = torch.float64
 
@@ -289,7 +290,7 @@ def test_rmse_criterion_matches_an_independent_quaternion(testdata):
 @functools.lru_cache(maxsize=None)
 def _fpfh_matches(path: Path):
     """Mutual nearest neighbours in FPFH space on 5 cm voxels: a matcher that never sees the pose."""
-    import open3d as o3d
+    o3d = open3d_or_skip()
     from scipy.spatial import cKDTree
 
     d = np.load(path)

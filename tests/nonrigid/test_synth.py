@@ -20,6 +20,7 @@ from nonrigid.synth import render as R
 from nonrigid.synth.dataset import SPLITS, ShapeSpec, assign_splits, plan_shapes
 from nonrigid.synth.pair import make_pair, rigid_fit_residual
 from nonrigid.synth.shapes import CREATURE_KINDS, make_creature
+from tests.helpers import open3d_or_skip
 
 #: small meshes and clouds keep the suite fast; the geometry checks do not depend on size
 FAST = SynthConfig(resolution=48, max_points=3000)
@@ -27,7 +28,7 @@ FAST = SynthConfig(resolution=48, max_points=3000)
 
 def _distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(P,) unsigned distance of points to a triangle mesh (Open3D's exact closest point)."""
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
@@ -122,7 +123,7 @@ def test_creatures_are_watertight_with_a_skeleton_inside(kind):
     assert 0.5 - 1e-9 <= shape.extent <= 2.0 + 1e-9
     assert abs(shape.vertices[:, 2].min()) < 1e-9  # stands on z = 0
     # every bone runs inside (or on) the body: bone midpoints are inside the closed surface
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(shape.vertices.astype(np.float32)), o3d.core.Tensor(shape.faces.astype(np.uint32)))
@@ -132,7 +133,7 @@ def test_creatures_are_watertight_with_a_skeleton_inside(kind):
 
 @pytest.mark.parametrize("family", D.FAMILIES)
 def test_families_are_smooth_and_do_not_fold(quadruped, family):
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     dets, crossing = [], []
     for seed in range(4):
@@ -154,7 +155,7 @@ def test_families_are_smooth_and_do_not_fold(quadruped, family):
 
 @pytest.mark.parametrize("kind", CREATURE_KINDS)
 def test_articulated_poses_of_every_creature_kind_stay_clean(kind):
-    import open3d as o3d
+    o3d = open3d_or_skip()
 
     shape = make_creature(np.random.default_rng(21), kind, resolution=40)
     for seed in range(2):
