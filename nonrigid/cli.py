@@ -151,15 +151,18 @@ def _format_metrics(metrics: dict | None) -> str:
 def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None, preview=True) -> dict:
     from .pipeline import Pipeline, ensure_writable_dir, export_result
 
+    from .runfolder import staged_run_folder
+
     ensure_writable_dir(out)  # fail before any work
-    pipeline = Pipeline(config)
-    loaded = pipeline.load(source, target, pair)
-    result = pipeline.run(loaded)
-    if args.__dict__.get("out_mesh"):
-        config.setdefault("export", {})["mesh_name"] = args.out_mesh
-    if not preview:
-        config.setdefault("export", {})["preview"] = False
-    export_result(result, out, config)
+    with staged_run_folder(out) as stage:  # locked; --out is replaced whole, or left as it was
+        pipeline = Pipeline(config)
+        loaded = pipeline.load(source, target, pair)
+        result = pipeline.run(loaded)
+        if args.__dict__.get("out_mesh"):
+            config.setdefault("export", {})["mesh_name"] = args.out_mesh
+        if not preview:
+            config.setdefault("export", {})["preview"] = False
+        export_result(result, stage, config)
     return {"result": result, "pair": loaded}
 
 

@@ -18,9 +18,9 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NumericalError
 from .fourdmatch import find_pairs, manifest_hash, read_manifest, select_by_manifest
-from .fsutil import write_json
+from .fsutil import folder_lock, write_json
 from .io import load_4dmatch_npz
 from .pipeline import Pipeline, ensure_writable_dir, pair_run_seed
 
@@ -87,9 +87,11 @@ def summarize(rows: list[dict], matcher: str, backend: str, config: dict, extra:
 
 def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str | None = None,
              retry_failed: bool = False, progress: bool = True, limit: int | None = None) -> dict:
-    """Evaluate every pair under ``data`` (folder, glob or file); returns the summary dict."""
-    from tqdm import tqdm
+    """Evaluate every pair under ``data`` (folder, glob or file); returns the summary dict.
 
+    The folder's lock is held throughout: a second ``eval`` (or ``run``) on the same ``out_dir``
+    gets InputError at once instead of running every pair again beside this one.
+    """
     refs = find_pairs(data)
     extra: dict = {"data": str(data)}
     if manifest is not None:
@@ -100,6 +102,14 @@ def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str 
     if limit is not None:
         refs = refs[:limit]
     out_dir = ensure_writable_dir(out_dir)
+    with folder_lock(out_dir, "eval"):  # a second eval on this --out is refused, not interleaved
+        return _run_eval_locked(refs, config, out_dir, extra, retry_failed, progress)
+
+
+def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry_failed: bool,
+                     progress: bool) -> dict:
+    from tqdm import tqdm
+
     results_path = out_dir / "results.jsonl"
     previous = read_results(results_path)
     done = {r["pair"]: r for r in previous if r.get("status") == "ok" or not retry_failed}
@@ -124,8 +134,12 @@ def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str 
             row["timings"] = result.timings
             row["seconds"] = float(sum(result.timings.values()))
             row["fallback"] = result.diagnostics.get("backend", {}).get("fallback")
+            if result.diagnostics.get("warnings"):
+                row["warnings"] = result.diagnostics["warnings"]
         except InputError as exc:
             row.update(status="error", error=str(exc))
+        except NumericalError as exc:  # non-finite values: the stage is named, the run goes on
+            row.update(status="error", error=str(exc), stage=exc.stage)
         except Exception as exc:  # record and go on: one bad pair must not stop a benchmark
             row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                        traceback=traceback.format_exc(limit=3))

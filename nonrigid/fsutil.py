@@ -1,16 +1,23 @@
-"""Atomic file writes: everything is written to a temporary name in the same folder, then renamed."""
+"""Atomic file writes (a temporary name in the same folder, then a rename), folder locks and folder swaps."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import fcntl
 import hashlib
 import json
 import os
+import socket
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["atomic_path", "write_json", "write_text", "file_sha256"]
+__all__ = ["atomic_path", "write_json", "write_text", "file_sha256", "folder_lock", "LOCK_NAME", "exchange_folders"]
+
+#: The lock file ``eval`` and ``run`` hold in their output folder while they write into it.
+LOCK_NAME = ".lock"
 
 
 @contextlib.contextmanager
@@ -57,3 +64,59 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         for block in iter(lambda: f.read(chunk), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | os.PathLike, command: str) -> Iterator[Path]:
+    """Hold an exclusive lock on ``folder`` (its ``.lock`` file) for the block; never waits.
+
+    A second holder gets :class:`~nonrigid.errors.InputError` naming the folder and the process
+    that holds it. The kernel drops the lock when the holder exits, killed or not, so a stale
+    ``.lock`` file never blocks a rerun.
+    """
+    from .errors import InputError
+
+    folder = Path(folder)
+    lock_path = folder / LOCK_NAME
+    fh = open(lock_path, "a+", encoding="utf-8")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        fh.seek(0)
+        holder = fh.read().strip() or "another process"
+        fh.close()
+        if exc.errno not in (errno.EAGAIN, errno.EACCES):
+            raise
+        raise InputError(folder, f"another {command} is writing into this folder ({holder}); wait for it to "
+                                 "finish or pass another --out") from None
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{command}, pid {os.getpid()} on {socket.gethostname()}\n")
+        fh.flush()
+        yield lock_path
+    finally:
+        fh.close()
+
+
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def exchange_folders(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Swap two folders in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported.
+
+    Readers of either path see the old tree or the new one, never a mix and never nothing.
+    """
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd = -100
+    result = renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE)
+    if result == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP if hasattr(errno, "ENOTSUP") else errno.EINVAL):
+        return False  # an old kernel or a file system without the flag
+    raise OSError(err, os.strerror(err), str(a))

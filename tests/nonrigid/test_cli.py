@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from nonrigid.cli import main
+from nonrigid.fsutil import LOCK_NAME
 from tests.helpers import make_pair_npz
 
 REPO = Path(__file__).resolve().parents[2]
@@ -133,7 +134,8 @@ def test_failed_rerun_keeps_previous_outputs(tmp_path):
     bad = tmp_path / "bad.npz"
     np.savez(bad, s_pc=np.zeros((20, 3)))
     assert main(["run", "--pair", str(bad), "--backend", "identity", "--out", str(out), "--quiet"]) == 2
-    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    # every file as it was; only the (empty, hidden) lock file of the failed run is new
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_NAME} == before
 
 
 def test_demo_uses_the_shipped_matcher_and_improves_the_bundled_pair(tmp_path):
