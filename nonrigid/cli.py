@@ -248,7 +248,9 @@ def cmd_warp(args) -> int:
         raise InputError(path, "deformation file not found")
     try:
         deformation = load_deformation(path, map_location=args.device or "cpu")
-    except (ValueError, RuntimeError, EOFError, OSError) as exc:
+    except ValueError as exc:  # load_deformation says what the file is not
+        raise InputError(path, str(exc)) from None
+    except (RuntimeError, EOFError, OSError) as exc:
         raise InputError(path, f"not a readable deformation ({(str(exc).splitlines() or [''])[0]})") from None
     geometry = read_geometry(args.input)
     output = Path(args.output) if args.output else Path(args.out or "out/warp") / f"warped_{Path(args.input).name}"
@@ -299,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s: %(message)s")
     if getattr(args, "quiet", False):
         warnings.simplefilter("ignore")
-    elif not debug:
+    shown_before = warnings.showwarning
+    if not debug:
         warnings.showwarning = _show_warning
     try:
         return int(args.func(args) or 0)
@@ -322,3 +325,5 @@ def main(argv: list[str] | None = None) -> int:
         first = str(exc).splitlines()[0] if str(exc) else ""
         print(f"internal error: {type(exc).__name__}: {first} (rerun with --debug for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        warnings.showwarning = shown_before  # main() may run inside another program (the tests)

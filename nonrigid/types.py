@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import importlib
 import os
+import pickle
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -251,10 +253,15 @@ def load_deformation(path: str | os.PathLike, map_location: str | torch.device =
         ValueError: the file is not a saved deformation, or names a class that is not one.
     """
     try:
-        payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
-    except Exception as exc:  # not a zip/pickle, a pickle of arbitrary objects, a truncated file, ...
+        with warnings.catch_warnings():  # torch's notes on pickle protocols are not the user's concern
+            warnings.simplefilter("ignore")
+            payload = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError("not a saved deformation: it holds Python objects other than tensors and plain values "
+                         "(a general pickle; nothing in it was run)") from None
+    except Exception as exc:  # not a zip/pickle, a truncated file, ...
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(f"not a saved deformation ({type(exc).__name__}: {first[:200]})") from None
+        raise ValueError(f"not a saved deformation ({type(exc).__name__}: {first[:160]})") from None
     if not isinstance(payload, dict) or "class" not in payload or "state_dict" not in payload:
         raise ValueError("not a saved deformation (missing 'class' or 'state_dict')")
     module_name, _, qualname = str(payload["class"]).partition(":")
@@ -275,7 +282,7 @@ def load_deformation(path: str | os.PathLike, map_location: str | torch.device =
         deformation.diagnostics = dict(payload.get("diagnostics") or {})
     except Exception as exc:  # wrong arguments or tensors for that class: another model's checkpoint
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(f"does not fit a {qualname} ({type(exc).__name__}: {first[:200]})") from None
+        raise ValueError(f"not a saved {qualname} ({type(exc).__name__}: {first[:160]})") from None
     return deformation.to(map_location)
 
 

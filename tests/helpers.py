@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from nonrigid.io import save_4dmatch_npz
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def rotation_z(angle: float) -> np.ndarray:
@@ -53,3 +57,10 @@ def open3d_or_skip():
         return require_open3d()
     except InputError as exc:
         pytest.skip(str(exc))
+
+
+def run_cli(*args, cwd=None, timeout=300):
+    """The CLI as a user runs it (a subprocess), so exit codes and stderr are the real ones."""
+    proc = subprocess.run([sys.executable, str(REPO / "run_pipeline.py"), *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=timeout)
+    return proc.returncode, proc.stdout, proc.stderr

@@ -1,8 +1,6 @@
 """Every command end to end in a temporary folder, and every bad input as exit code 2."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,16 +9,7 @@ import trimesh
 
 from nonrigid.cli import main
 from nonrigid.fsutil import LOCK_NAME
-from tests.helpers import make_pair_npz
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def run_cli(*args, cwd=None):
-    """The CLI as a user runs it (a subprocess), so exit codes and stderr are the real ones."""
-    proc = subprocess.run([sys.executable, str(REPO / "run_pipeline.py"), *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd)
-    return proc.returncode, proc.stdout, proc.stderr
+from tests.helpers import make_pair_npz, run_cli
 
 
 @pytest.fixture
