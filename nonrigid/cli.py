@@ -257,6 +257,8 @@ def cmd_warp(args) -> int:
     ensure_writable_dir(output.parent)
     with torch.no_grad():
         warped = deformation.warp(torch.as_tensor(geometry.points, device=args.device or "cpu"))
+    if not bool(torch.isfinite(warped).all()):  # nothing non-finite is written
+        raise InputError(path, f"warps {args.input} to NaN or infinite points")
     write_geometry(output, warped.cpu().numpy(), geometry.mesh)
     _print(args, f"warp: {len(geometry.points)} points -> {output}")
     return 0

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
 import yaml
 
-from .errors import InputError
+from .errors import InputError, InputWarning
 
 __all__ = ["parse_value", "apply_overrides", "build_dataclass", "load_yaml", "dump_yaml", "deep_merge"]
 
@@ -63,11 +64,15 @@ def load_yaml(path: str | Path) -> dict:
     if not path.is_file():
         raise InputError(path, "config file not found")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as exc:
+        raise InputError(path, f"not a text file (byte {exc.start} is not UTF-8)") from None
     except yaml.YAMLError as exc:
         raise InputError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
         raise InputError(path, "config must be a mapping at the top level")
+    if not data:
+        warnings.warn(f"{path}: config file is empty; using the defaults", InputWarning, stacklevel=2)
     return data
 
 
@@ -108,6 +113,8 @@ def build_dataclass(cls: type, values: dict, where: str = "") -> Any:
     """Instantiate dataclass ``cls`` from ``values``, type-checked; unknown keys are an error."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
+    if not isinstance(values, dict):  # e.g. "io:" with nothing under it in a YAML file
+        raise InputError("--config/--set", f"{where or cls.__name__} must be a mapping of options, got {values!r:.60}")
     unknown = sorted(set(values) - names)
     if unknown:
         raise InputError("--set", f"unknown option(s) for {where or cls.__name__}: {', '.join(unknown)}; "

@@ -42,6 +42,8 @@ MESH_EXTS = (".ply", ".obj", ".off", ".stl")
 POINT_EXTS = (".pcd", ".xyz", ".npy", ".txt")
 READ_EXTS = MESH_EXTS + POINT_EXTS + (".npz",)
 
+#: Text formats without element counts in a header: truncation can only be guessed from the last byte.
+HEADERLESS_TEXT_EXTS = (".obj", ".xyz", ".txt")
 #: Fewer points than this cannot be registered meaningfully.
 MIN_POINTS = 10
 #: Non-finite points are dropped (with a warning) while they are at most this share of the cloud.
@@ -172,9 +174,41 @@ def _read_mesh(path: Path) -> LoadedGeometry:
     return LoadedGeometry(points, MeshData(faces=faces, uv=uv, vertex_normals=normals, trimesh=loaded))
 
 
+#: An array whose header asks for more bytes than this is refused before anything is allocated.
+MAX_ARRAY_BYTES = 1 << 31
+
+
+def _check_npy_header(path: object, fh, available: int, label: str = "") -> None:
+    """Read an .npy header from ``fh`` and refuse arrays of objects, or larger than the bytes that follow.
+
+    ``np.load`` allocates the whole array the header declares before it reads the data, so a
+    20-byte file claiming shape (10**9, 3) would otherwise ask for 24 GB.
+    """
+    what = f"{label!r} " if label else ""
+    try:
+        version = np.lib.format.read_magic(fh)
+        start = fh.tell()
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(fh)
+        header_bytes = fh.tell() - start + 8  # magic and version
+    except Exception as exc:  # not an .npy header (versions 2 and 3 share their layout)
+        raise InputError(path, f"{what}is not a valid .npy array ({(str(exc).splitlines() or [''])[0]})") from None
+    if dtype.hasobject:
+        raise InputError(path, f"{what}holds Python objects, not numbers (it is not loaded)")
+    needed = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    if needed > MAX_ARRAY_BYTES:
+        raise InputError(path, f"{what}declares shape {shape} ({needed / 2**30:.3g} GiB), more than the limit of "
+                               f"{MAX_ARRAY_BYTES / 2**30:.0f} GiB")
+    if needed > available - header_bytes:
+        raise InputError(path, f"truncated: {what}declares shape {shape} ({needed} bytes) but "
+                               f"{max(available - header_bytes, 0)} bytes follow its header")
+
+
 def _read_points(path: Path) -> LoadedGeometry:
     ext = path.suffix.lower()
     if ext == ".npy":
+        with open(path, "rb") as fh:
+            _check_npy_header(path, fh, path.stat().st_size)
         try:
             arr = np.load(path, allow_pickle=False)
         except Exception as exc:
@@ -199,6 +233,13 @@ def read_geometry(path: str | os.PathLike) -> LoadedGeometry:
     if ext not in MESH_EXTS + POINT_EXTS:
         raise InputError(path, f"unknown extension {ext or '(none)'!r}; expected one of {', '.join(MESH_EXTS + POINT_EXTS)}")
     _check_file(path)
+    if ext in HEADERLESS_TEXT_EXTS:
+        with open(path, "rb") as fh:
+            fh.seek(-1, os.SEEK_END)
+            if fh.read(1) not in (b"\n", b"\r"):
+                # these formats declare no counts: a cut-short file would otherwise read as a smaller one
+                warnings.warn(f"{path}: does not end with a line break; if the file was cut short, its last rows "
+                              "are missing", InputWarning, stacklevel=2)
     return _read_mesh(path) if ext in MESH_EXTS else _read_points(path)
 
 
@@ -223,7 +264,12 @@ def _npz_array(path: Path, data, key: str, shape: tuple | None = None) -> np.nda
     if key not in data:
         raise InputError(path, f"missing required key {key!r} (has: {', '.join(sorted(data.keys()))})")
     try:
+        member = data.zip.getinfo(f"{key}.npy")
+        with data.zip.open(member) as fh:
+            _check_npy_header(path, fh, member.file_size, key)
         arr = np.asarray(data[key])
+    except InputError:
+        raise
     except Exception as exc:  # object arrays (pickles), a corrupted member, ...
         raise InputError(path, f"{key!r} cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
     if np.iscomplexobj(arr):

@@ -276,6 +276,10 @@ def load_deformation(path: str | os.PathLike, map_location: str | torch.device =
         raise ValueError(f"saved deformation names an unknown class {payload['class']!r}") from exc
     if not (isinstance(obj, type) and issubclass(obj, Deformation)):
         raise ValueError(f"{payload['class']!r} is not a Deformation")
+    state = payload["state_dict"]
+    if isinstance(state, dict) and any(isinstance(v, torch.Tensor) and v.is_floating_point()
+                                       and not bool(torch.isfinite(v).all()) for v in state.values()):
+        raise ValueError("not a usable deformation: its parameters hold NaN or infinite values")
     try:
         deformation = obj(**dict(payload.get("init_kwargs") or {}))
         deformation.load_state_dict(payload["state_dict"])

@@ -64,3 +64,12 @@ def run_cli(*args, cwd=None, timeout=300):
     proc = subprocess.run([sys.executable, str(REPO / "run_pipeline.py"), *map(str, args)], capture_output=True,
                           text=True, cwd=cwd, timeout=timeout)
     return proc.returncode, proc.stdout, proc.stderr
+
+
+def lzf_literals(data: bytes) -> bytes:
+    """A valid LZF stream of literal runs only (an independent, trivially correct encoder)."""
+    out = bytearray()
+    for i in range(0, len(data), 32):
+        chunk = data[i:i + 32]
+        out += bytes([len(chunk) - 1]) + chunk
+    return bytes(out)

@@ -11,7 +11,7 @@ import trimesh
 from nonrigid.errors import InputError
 from nonrigid.io import read_geometry
 from nonrigid.pointfiles import check_mesh_header, lzf_decompress, read_pcd, write_pcd
-from tests.helpers import open3d_or_skip
+from tests.helpers import lzf_literals, open3d_or_skip
 
 
 def _cloud(n=500, seed=0):
@@ -41,18 +41,9 @@ def test_pcd_writer_is_read_by_open3d(tmp_path):
     np.testing.assert_array_equal(read_pcd(tmp_path / "w.pcd"), pts.astype(np.float32))
 
 
-def _lzf_literals(data: bytes) -> bytes:
-    """A valid LZF stream of literal runs only (an independent, trivially correct encoder)."""
-    out = bytearray()
-    for i in range(0, len(data), 32):
-        chunk = data[i:i + 32]
-        out += bytes([len(chunk) - 1]) + chunk
-    return bytes(out)
-
-
 def test_lzf_literals_and_back_references():
     data = bytes(range(200))
-    assert lzf_decompress(_lzf_literals(data), len(data)) == data
+    assert lzf_decompress(lzf_literals(data), len(data)) == data
     # "abc" then a back reference of length 9 at distance 3 (overlapping): abcabcabcabc
     stream = bytes([2]) + b"abc" + bytes([(7 << 5) | 0, 0, 2])  # length 7 + 0 + 2 = 9, distance 2 + 1 = 3
     assert lzf_decompress(stream, 12) == b"abcabcabcabc"
@@ -61,13 +52,13 @@ def test_lzf_literals_and_back_references():
     with pytest.raises(InputError, match="overruns"):
         lzf_decompress(bytes([10]) + b"abc", 11)
     with pytest.raises(InputError, match="unpacks to"):
-        lzf_decompress(_lzf_literals(b"abcd"), 5)
+        lzf_decompress(lzf_literals(b"abcd"), 5)
 
 
 def test_pcd_with_lzf_data_written_here(tmp_path):
     pts = _cloud(40, seed=3).astype(np.float32)
     raw = b"".join(np.ascontiguousarray(pts[:, k]).tobytes() for k in range(3))  # column-major
-    packed = _lzf_literals(raw)
+    packed = lzf_literals(raw)
     header = ("VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 40\nHEIGHT 1\n"
               "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 40\nDATA binary_compressed\n").encode()
     (tmp_path / "c.pcd").write_bytes(header + struct.pack("<II", len(packed), len(raw)) + packed)
