@@ -194,6 +194,25 @@ def _append_jsonl(path: Path, row: dict) -> None:
         f.write(json.dumps(row) + "\n")
 
 
+def _trim_log(path: Path, step: int) -> None:
+    """Keep the rows of a jsonl log up to ``step``: a run killed after logging a step but before saving
+    it repeats that step on resume (or, killed before its first checkpoint, starts again from step 0),
+    and no row may appear twice. A torn last line goes too."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            break
+        if isinstance(row, dict) and int(row.get("step", 0)) <= step:
+            kept.append(line + "\n")
+    from nonrigid.fsutil import write_text
+
+    write_text(path, "".join(kept))
+
+
 def _broadcast(obj, dist_info: DistInfo):
     if not dist_info.distributed:
         return obj
@@ -263,6 +282,9 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         saved = ckpt.payload.get("train_state", {})
         state.update({k: saved[k] for k in state if k in saved and k != "world"})
         _set_rng_state(ckpt.payload.get("rng"))
+    if dist_info.main:  # a fresh start (step 0) empties an earlier attempt's logs
+        for log in ("train_log.jsonl", "val_log.jsonl"):
+            _trim_log(out / log, state["step"])
     if dist_info.main:
         from nonrigid.config import dump_yaml
         from nonrigid.fsutil import write_text

@@ -73,3 +73,27 @@ def lzf_literals(data: bytes) -> bytes:
         chunk = data[i:i + 32]
         out += bytes([len(chunk) - 1]) + chunk
     return bytes(out)
+
+
+def kill_at_a_random_moment(proc: subprocess.Popen, log: Path, rng, max_rows: int, max_pause_s: float = 0.3,
+                            guard_s: float = 300.0) -> int:
+    """SIGKILL ``proc`` at a seeded random moment: once ``log`` holds k rows (k in 1..max_rows), plus a random
+    pause of up to ``max_pause_s``, so that the kill lands anywhere inside the next row's work or write.
+
+    Returns k. The process may already have finished by then (the caller's comparison holds either way).
+    ``guard_s`` only stops a hung child from hanging the suite.
+    """
+    import signal
+    import time
+
+    k = int(rng.integers(1, max_rows + 1))
+    deadline = time.monotonic() + guard_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        if log.exists() and log.read_bytes().count(b"\n") >= k:
+            break
+        time.sleep(0.02)
+    time.sleep(float(rng.uniform(0.0, max_pause_s)))
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return k

@@ -175,7 +175,17 @@ def test_train_command_runs_two_steps_then_resumes(tmp_path, data):
     assert step_count(second) == step_count(first) + 1
 
 
-def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path, data):
+@pytest.fixture
+def one_thread():
+    """Bit-exact comparisons need one intra-op thread: two runs with 2 threads already differ in the last bit
+    (about 3e-8 in the KPConv weights after 3 steps, measured on this project's 2-core CI machine)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path, data, one_thread):
     cfg = tiny_config(limits=(6, 12, 22, 30))
     straight = train(cfg, TrainOptions(data=data, out=tmp_path / "a", max_steps=3, val_steps=1, progress=False))
     train(tiny_config(limits=(6, 12, 22, 30)),
@@ -242,3 +252,47 @@ def test_train_under_torchrun_with_two_processes(tmp_path, data):
     assert ckpt.payload["train_state"]["world"] == 2 and ckpt.payload["step"] == 2
     # 3 pairs over 2 ranks: DistributedSampler pads to 4 → one batch of 2 per rank and epoch
     assert log[1]["epoch"] == 1
+
+
+def test_train_killed_at_a_random_moment_and_resumed_ends_with_the_uninterrupted_weights(tmp_path, data):
+    """SIGKILL mid-run, then resume from last.pt (or start again when no checkpoint was written yet)."""
+    from tests.helpers import kill_at_a_random_moment
+
+    steps = 5
+    base = [sys.executable, str(REPO / "run_pipeline.py"), "train"]
+    fresh = [*base, "--preset", "small", *sets(), "--data", str(data), "--max-steps", str(steps), "--save-every", "1",
+             "--val-steps", "1", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # bit-exact weights need one thread (see one_thread)
+    subprocess.run([*fresh, "--out", str(tmp_path / "straight")], check=True, timeout=600, env=env)
+
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([*fresh, "--out", str(run)], env=env)
+    kill_at_a_random_moment(proc, run / "train_log.jsonl", np.random.default_rng(3), max_rows=3, max_pause_s=0.5)
+    assert proc.returncode == -9, "training finished before it could be killed"
+    if (run / "last.pt").exists():
+        resume = [*base, "--resume", str(run / "last.pt"), "--max-steps", str(steps), "--val-steps", "1", "--quiet"]
+    else:
+        resume = [*fresh, "--out", str(run)]
+    subprocess.run(resume, check=True, timeout=600, env=env)
+
+    a = load_checkpoint(tmp_path / "straight" / "last.pt")
+    b = load_checkpoint(run / "last.pt")
+    assert a.payload["step"] == b.payload["step"] == steps
+    for key, value in a.model_state.items():
+        assert torch.equal(value, b.model_state[key]), key
+    drop = lambda log: [{k: v for k, v in r.items() if k != "seconds"} for r in log]  # noqa: E731
+    assert drop(rows(run / "train_log.jsonl")) == drop(rows(tmp_path / "straight" / "train_log.jsonl"))
+    assert [r["step"] for r in rows(run / "train_log.jsonl")] == list(range(1, steps + 1))
+
+
+def test_resume_after_a_kill_between_logging_and_saving_logs_each_step_once(tmp_path, data, one_thread):
+    """Killed after writing step 3's row but before saving last.pt at step 3: resume repeats step 3 from step 2."""
+    out = tmp_path / "run"
+    train(tiny_config(limits=(6, 12, 22, 30)),
+          TrainOptions(data=data, out=out, max_steps=2, val_steps=1, progress=False, save_every=1))
+    log = out / "train_log.jsonl"
+    logged = rows(log)
+    with open(log, "a") as fh:  # the killed step's row, and a torn line after it
+        fh.write(json.dumps(dict(logged[-1], step=3)) + "\n" + '{"step": 4, "lo')
+    train(None, TrainOptions(data=data, out=out, max_steps=3, val_steps=1, progress=False, resume=out / "last.pt"))
+    assert [r["step"] for r in rows(log)] == [1, 2, 3]  # was [1, 2, 3, 3] and a torn line

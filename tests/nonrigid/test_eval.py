@@ -73,3 +73,39 @@ def test_eval_refuses_pairs_without_ground_truth(folder, tmp_path):
     rows = {r["pair"]: r for r in read_results(tmp_path / "o" / "results.jsonl")}
     assert rows["bear/cam1_0005_cam2_0015.npz"]["status"] == "error"
     assert "no ground-truth flow" in rows["bear/cam1_0005_cam2_0015.npz"]["error"]
+
+
+def _comparable(rows: list[dict]) -> dict:
+    """Rows by pair, without what differs between two runs of the same work (seconds, timings)."""
+    drop = {"wall_s", "seconds", "timings"}
+    return {r["pair"]: {k: v for k, v in r.items() if k not in drop} for r in rows}
+
+
+def test_eval_killed_at_a_random_moment_and_resumed_equals_an_uninterrupted_run(tmp_path):
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from tests.helpers import REPO, kill_at_a_random_moment
+
+    data = tmp_path / "data"
+    for k in range(12):
+        make_pair_npz(data / "seq" / f"cam1_{k:04d}_cam2_{k + 10:04d}.npz", n=300, seed=k)
+    args = ["--data", str(data), "--matcher", "gt", "--backend", "rigid", "--quiet"]
+    cmd = [sys.executable, str(REPO / "run_pipeline.py"), "eval"]
+    subprocess.run([*cmd, *args, "--out", str(tmp_path / "straight")], check=True, timeout=600)
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*cmd, *args, "--out", str(out)])
+    kill_at_a_random_moment(proc, out / "results.jsonl", np.random.default_rng(7), max_rows=5, max_pause_s=0.05)
+    assert proc.returncode == -9, "the eval finished before it could be killed"  # 7+ pairs were left to do
+    assert len(read_results(out / "results.jsonl")) < 12
+    subprocess.run([*cmd, *args, "--out", str(out)], check=True, timeout=600)  # resume
+
+    straight = read_results(tmp_path / "straight" / "results.jsonl")
+    resumed = read_results(out / "results.jsonl")
+    assert len(resumed) == 12 and len({r["pair"] for r in resumed}) == 12  # every pair exactly once
+    assert _comparable(resumed) == _comparable(straight)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["pairs"] == 12 and summary["EPE"] == json.loads((tmp_path / "straight" / "summary.json").read_text())["EPE"]
