@@ -65,11 +65,16 @@ def staged_run_folder(out: str | os.PathLike) -> Iterator[Path]:
     On failure ``out`` is untouched and the staging folder is removed. ``report.json`` in the
     staging folder is rewritten so that its ``outputs`` name the final paths.
     """
-    out = Path(out)
-    out = out.resolve() if out.is_symlink() else out  # replace the folder a link points to, not the link
+    out = Path(out).resolve()  # absolute, and the folder a link points to rather than the link
+    if out == Path.cwd().resolve() or out in Path.cwd().resolve().parents:
+        raise InputError(out, "is the current folder (or holds it); run replaces its --out whole: pass a subfolder")
     with folder_lock(out, "run"):
         check_replaceable(out)
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+        try:
+            stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+        except OSError as exc:
+            raise InputError(out.parent, f"cannot create the staging folder for --out {out.name} here "
+                                         f"({exc.strerror or exc}); run writes beside its output folder") from None
         try:
             os.chmod(stage, 0o777 & ~_umask())
             yield stage

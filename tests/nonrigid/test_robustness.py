@@ -254,6 +254,17 @@ def test_run_refuses_a_folder_with_other_files(tmp_path, target, pairs, capsys):
     assert "another run is writing" in one_error_line(capsys.readouterr().err)
 
 
+def test_run_refuses_the_current_folder_as_out(tmp_path, target, monkeypatch, capsys):
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    src = cloud(tmp_path, "src.npy", sphere_points(150, np.random.default_rng(3)))
+    for out in (".", str(tmp_path)):
+        assert main(["run", "--source", str(src), "--target", str(target), "--out", out, *FAST]) == 2
+        assert "is the current folder" in one_error_line(capsys.readouterr().err)
+    assert sorted(p.name for p in here.iterdir()) == []
+
+
 # ------------------------------------------------------------------------------------------ non-finite stages
 
 
