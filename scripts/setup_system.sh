@@ -1,5 +1,5 @@
 #!/bin/sh
-# System libraries the Python wheels need on Linux: Open3D's ray casting (libusb-1.0, libgomp) and VTK's
+# System libraries the Python wheels need on Linux: Open3D's ray casting (libusb-1.0, libgomp, EGL/GL) and VTK's
 # off-screen previews (EGL/GL). A no-op when they are already there or on a system that does not need
 # them (macOS, Windows); installs them with apt-get on Debian/Ubuntu (as root, or through sudo); prints
 # what to install and fails otherwise. The README's quick start and .ci/run both call it.

@@ -56,16 +56,18 @@ def default_intrinsics() -> np.ndarray:
 def require_open3d():
     """The ``open3d`` module, or InputError naming the system package to install when it cannot load.
 
-    Open3D's wheel links ``libusb-1.0`` (and ``libgomp``), which a minimal Linux image lacks; only
-    ray casting (``synth``, ``convert meshes --views``) needs it.
+    Open3D's wheel links ``libusb-1.0``, ``libgomp`` and ``libEGL``/``libGL``, which a minimal Linux
+    image lacks; only ray casting (``synth``, ``convert meshes --views``) needs it.
     """
     try:
         import open3d
-    except (ImportError, OSError) as exc:
+    except ModuleNotFoundError:
+        raise InputError("open3d", "is not installed; ray casting needs it: pip install open3d") from None
+    except (ImportError, OSError) as exc:  # the wheel is there, a system library it links is not
         reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
         raise InputError("open3d", f"cannot be loaded ({reason}); ray casting needs it: install the system "
-                                   "libraries with `sh scripts/setup_system.sh` (Debian/Ubuntu: "
-                                   "apt-get install libusb-1.0-0 libgomp1), or `pip install open3d`") from None
+                                   "libraries with `sh scripts/setup_system.sh` (Debian/Ubuntu: apt-get install "
+                                   "libusb-1.0-0 libgomp1 libegl1 libgl1)") from None
     return open3d
 
 

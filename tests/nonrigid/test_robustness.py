@@ -21,6 +21,8 @@ from nonrigid.cli import main
 from nonrigid.errors import NumericalError
 from nonrigid.evaluation import read_results, run_eval
 from nonrigid.fsutil import folder_lock
+from nonrigid.io import read_geometry
+from nonrigid.pointfiles import write_pcd
 from nonrigid.pipeline import Pipeline, resolve_config
 from tests.helpers import REPO, make_pair_npz, run_cli, sphere_points
 
@@ -315,3 +317,25 @@ def test_non_finite_warped_points_stop_the_pair_in_stage_interpolate(tmp_path, m
     line = one_error_line(capsys.readouterr().err)
     assert "stage 'interpolate'" in line and "internal error" not in line, line
     assert not (tmp_path / "o" / "report.json").exists()
+
+
+# ------------------------------------------------------------------------------------------ Open3D missing
+
+
+def test_open3d_that_cannot_load_is_one_line_naming_the_system_packages(monkeypatch, tmp_path, capsys):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_libusb(name, *args, **kwargs):
+        if name == "open3d":
+            raise ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or directory")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_libusb)
+    assert main(["synth", "--out", str(tmp_path / "s"), "--n", "1", "--quiet"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "error: open3d: cannot be loaded (libusb-1.0.so.0" in line and "apt-get install libusb-1.0-0" in line
+    # reading and writing clouds does not need it
+    write_pcd(tmp_path / "c.pcd", sphere_points(50, np.random.default_rng(0)))
+    assert read_geometry(tmp_path / "c.pcd").points.shape == (50, 3)
