@@ -13,7 +13,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, NumericalError
 
 __all__ = ["main", "build_parser"]
 
@@ -158,15 +158,18 @@ def _format_metrics(metrics: dict | None) -> str:
 def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None, preview=True) -> dict:
     from .pipeline import Pipeline, ensure_writable_dir, export_result
 
+    from .runfolder import staged_run_folder
+
     ensure_writable_dir(out)  # fail before any work
-    pipeline = Pipeline(config)
-    loaded = pipeline.load(source, target, pair)
-    result = pipeline.run(loaded)
-    if args.__dict__.get("out_mesh"):
-        config.setdefault("export", {})["mesh_name"] = args.out_mesh
-    if not preview:
-        config.setdefault("export", {})["preview"] = False
-    export_result(result, out, config)
+    with staged_run_folder(out) as stage:  # locked; --out is replaced whole, or left as it was
+        pipeline = Pipeline(config)
+        loaded = pipeline.load(source, target, pair)
+        result = pipeline.run(loaded)
+        if args.__dict__.get("out_mesh"):
+            config.setdefault("export", {})["mesh_name"] = args.out_mesh
+        if not preview:
+            config.setdefault("export", {})["preview"] = False
+        export_result(result, stage, config)
     return {"result": result, "pair": loaded}
 
 
@@ -252,13 +255,17 @@ def cmd_warp(args) -> int:
         raise InputError(path, "deformation file not found")
     try:
         deformation = load_deformation(path, map_location=args.device or "cpu")
-    except (ValueError, RuntimeError, EOFError, OSError) as exc:
-        raise InputError(path, f"not a readable deformation ({str(exc).splitlines()[0]})") from None
+    except ValueError as exc:  # load_deformation says what the file is not
+        raise InputError(path, str(exc)) from None
+    except (RuntimeError, EOFError, OSError) as exc:
+        raise InputError(path, f"not a readable deformation ({(str(exc).splitlines() or [''])[0]})") from None
     geometry = read_geometry(args.input)
     output = Path(args.output) if args.output else Path(args.out or "out/warp") / f"warped_{Path(args.input).name}"
     ensure_writable_dir(output.parent)
     with torch.no_grad():
         warped = deformation.warp(torch.as_tensor(geometry.points, device=args.device or "cpu"))
+    if not bool(torch.isfinite(warped).all()):  # nothing non-finite is written
+        raise InputError(path, f"warps {args.input} to NaN or infinite points")
     write_geometry(output, warped.cpu().numpy(), geometry.mesh)
     _print(args, f"warp: {len(geometry.points)} points -> {output}")
     return 0
@@ -295,6 +302,11 @@ def _run_report(name: str, args) -> int:
     return int(report(args) or 0)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line for the user (``warning: ...``), without Python's source line."""
+    print(f"warning: {message}", file=file or sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -302,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s: %(message)s")
     if getattr(args, "quiet", False):
         warnings.simplefilter("ignore")
+    shown_before = warnings.showwarning
+    if not debug:
+        warnings.showwarning = _show_warning
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
@@ -309,6 +324,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except NumericalError as exc:
+        if debug:
+            raise
+        print(f"error: {exc} (a numerical failure; rerun with --debug for the traceback)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
@@ -318,3 +338,5 @@ def main(argv: list[str] | None = None) -> int:
         first = str(exc).splitlines()[0] if str(exc) else ""
         print(f"internal error: {type(exc).__name__}: {first} (rerun with --debug for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        warnings.showwarning = shown_before  # main() may run inside another program (the tests)

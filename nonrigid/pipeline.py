@@ -34,7 +34,7 @@ import torch
 
 from . import __version__
 from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
-from .errors import InputError
+from .errors import InputError, NumericalError, collect_warnings
 from .fsutil import write_json
 from .io import load_pair, pair_seed
 from .registry import build_backend, build_matcher, build_pruner
@@ -182,8 +182,30 @@ class Pipeline:
 
         ``result.correspondences`` are the pruned matches the back-end used; the metrics' IR / NFMR are
         those of the matcher's raw output (the paper's matcher metrics) and ``metrics["pruned"]`` those
-        of the pruned set.
+        of the pruned set. ``diagnostics['warnings']`` lists the warnings for the user: the input's
+        (``pair.meta``) and those the stages issued. A stage whose values turn non-finite raises
+        :class:`~nonrigid.errors.NumericalError` naming it; nothing non-finite travels on.
         """
+        return self._with_warnings(pair, lambda: self._match_and_register(pair, seed))
+
+    def register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None = None,
+                 timings: Optional[dict] = None) -> RegistrationResult:
+        """prune → deform → interpolate → evaluate for correspondences made elsewhere (None: none at all).
+
+        ``run`` does this after its matcher; benchmarks call it with correspondences they built
+        (e.g. contaminated ground truth). Warnings and errors as in :meth:`run`.
+        """
+        return self._with_warnings(pair, lambda: self._register(pair, corr, seed, timings))
+
+    @staticmethod
+    def _with_warnings(pair: PointCloudPair, stages) -> RegistrationResult:
+        caught: list[str] = list(pair.meta.get("warnings", []))
+        with collect_warnings(caught):
+            result = stages()
+        result.diagnostics["warnings"] = caught
+        return result
+
+    def _match_and_register(self, pair: PointCloudPair, seed: int | None) -> RegistrationResult:
         seed = self.config["seed"] if seed is None else seed
         torch.manual_seed(seed)
         pair = pair.to(self.device)
@@ -193,15 +215,10 @@ class Pipeline:
         _sync(self.device)
         match_seconds = time.perf_counter() - t0
         uses_matches = getattr(self.matcher, "produces_matches", True)
-        return self.register(pair, corr if uses_matches else None, seed, timings={"match": match_seconds})
+        return self._register(pair, corr if uses_matches else None, seed, timings={"match": match_seconds})
 
-    def register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None = None,
-                 timings: Optional[dict] = None) -> RegistrationResult:
-        """prune → deform → interpolate → evaluate for correspondences made elsewhere (None: none at all).
-
-        ``run`` calls this after its matcher; benchmarks call it with correspondences they built
-        (e.g. contaminated ground truth).
-        """
+    def _register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None,
+                  timings: Optional[dict]) -> RegistrationResult:
         seed = self.config["seed"] if seed is None else seed
         torch.manual_seed(seed)
         pair = pair.to(self.device)
@@ -214,6 +231,7 @@ class Pipeline:
 
         raw_corr = corr
         if uses_matches:
+            _check_finite_correspondences(corr)
             corr = Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points.to(self.device),
                                    corr.tgt_points.to(self.device), corr.confidence.to(self.device), dict(corr.meta))
             t0 = time.perf_counter()
@@ -237,7 +255,7 @@ class Pipeline:
         _sync(self.device)
         timings["interpolate"] = time.perf_counter() - t0
         if not torch.isfinite(flow).all():
-            raise RuntimeError(f"{pair.name}: the fitted deformation produced non-finite flow")
+            raise NumericalError("interpolate", f"{pair.name}: the fitted deformation produced non-finite flow")
 
         t0 = time.perf_counter()
         metrics = evaluate(pair, flow, raw_corr if uses_matches else None, self.eval_cfg)
@@ -251,6 +269,15 @@ class Pipeline:
         diagnostics["chamfer_after"] = float(chamfer_l1(pair.src + flow, pair.tgt))
         return RegistrationResult(pair=pair, correspondences=corr, deformation=deformation, flow=flow,
                                   metrics=metrics, timings=timings, diagnostics=diagnostics)
+
+
+def _check_finite_correspondences(corr: Correspondences) -> None:
+    """NumericalError (stage 'match') when a matcher returned NaN or infinite points or confidences."""
+    for label, values in (("confidence", corr.confidence), ("source points", corr.src_points),
+                          ("target points", corr.tgt_points)):
+        if values.numel() and not bool(torch.isfinite(values).all()):
+            num_bad = int((~torch.isfinite(values.reshape(len(values), -1))).any(1).sum())
+            raise NumericalError("match", f"the matcher returned {num_bad} correspondence(s) with non-finite {label}")
 
 
 def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspondences],

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from nonrigid.io import save_4dmatch_npz
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def rotation_z(angle: float) -> np.ndarray:
@@ -40,3 +44,56 @@ def make_pair_npz(path: Path, n: int = 400, seed: int = 0, amplitude: float = 0.
     metric_index = np.sort(order[: num_vis // 2])
     return save_4dmatch_npz(path, s_pc=src, t_pc=tgt, s2t_flow=flow, rot=rot, trans=trans,
                             correspondences=corr, metric_index=metric_index, s_overlap_rate=visible)
+
+
+def open3d_or_skip():
+    """The open3d module, or skip the test with the reason (and the system package to install)."""
+    import pytest
+
+    from nonrigid.errors import InputError
+    from nonrigid.synth.render import require_open3d
+
+    try:
+        return require_open3d()
+    except InputError as exc:
+        pytest.skip(str(exc))
+
+
+def run_cli(*args, cwd=None, timeout=300):
+    """The CLI as a user runs it (a subprocess), so exit codes and stderr are the real ones."""
+    proc = subprocess.run([sys.executable, str(REPO / "run_pipeline.py"), *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=timeout)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+def lzf_literals(data: bytes) -> bytes:
+    """A valid LZF stream of literal runs only (an independent, trivially correct encoder)."""
+    out = bytearray()
+    for i in range(0, len(data), 32):
+        chunk = data[i:i + 32]
+        out += bytes([len(chunk) - 1]) + chunk
+    return bytes(out)
+
+
+def kill_at_a_random_moment(proc: subprocess.Popen, log: Path, rng, max_rows: int, max_pause_s: float = 0.3,
+                            guard_s: float = 300.0) -> int:
+    """SIGKILL ``proc`` at a seeded random moment: once ``log`` holds k rows (k in 1..max_rows), plus a random
+    pause of up to ``max_pause_s``, so that the kill lands anywhere inside the next row's work or write.
+
+    Returns k. The process may already have finished by then (the caller's comparison holds either way).
+    ``guard_s`` only stops a hung child from hanging the suite.
+    """
+    import signal
+    import time
+
+    k = int(rng.integers(1, max_rows + 1))
+    deadline = time.monotonic() + guard_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        if log.exists() and log.read_bytes().count(b"\n") >= k:
+            break
+        time.sleep(0.02)
+    time.sleep(float(rng.uniform(0.0, max_pause_s)))
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return k
