@@ -163,3 +163,29 @@ def test_none_pruner_and_registry():
         build_pruner("consistency", {"radiuss": 1.0})
     with pytest.raises(InputError, match="null_quantile"):
         build_pruner("consistency", {"null_quantile": 1.5})
+
+
+def test_run_records_the_pruning_in_report_and_metrics(tmp_path):
+    import json
+
+    from nonrigid.cli import main
+    from tests.helpers import make_pair_npz
+
+    pair = make_pair_npz(tmp_path / "pair.npz", n=400)
+    fast = ["--set", "backend.max_iters=3", "--set", "matcher.max_matches=120", "--no-preview", "--quiet"]
+    assert main(["run", "--pair", str(pair), "--matcher", "gt", "--out", str(tmp_path / "a")] + fast) == 0
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    prune = report["diagnostics"]["prune"]
+    assert prune["pruner"] == "consistency" and prune["in"] == 120 and prune["kept"] == 120  # exact matches
+    assert report["config"]["pruner"] == {"name": "consistency"} and "prune" in report["timings_s"]
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert metrics["pruned"]["num_correspondences"] == 120 and metrics["pruned"]["IR"] == 100.0
+    assert main(["run", "--pair", str(pair), "--matcher", "gt", "--pruner", "none", "--out", str(tmp_path / "b")]
+                + fast) == 0
+    assert json.loads((tmp_path / "b" / "report.json").read_text())["diagnostics"]["prune"]["pruner"] == "none"
+    # without a matcher there is nothing to prune: no prune stage, no record
+    assert main(["run", "--pair", str(pair), "--matcher", "none", "--out", str(tmp_path / "c"),
+                 "--set", "backend.max_iters=3", "--no-preview", "--quiet"]) == 0
+    report = json.loads((tmp_path / "c" / "report.json").read_text())
+    assert "prune" not in report["diagnostics"] and "prune" not in report["timings_s"]
+    assert main(["run", "--pair", str(pair), "--pruner", "nope", "--out", str(tmp_path / "d")] + fast) == 2
