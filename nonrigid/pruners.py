@@ -101,7 +101,7 @@ class ConsistencyConfig:
     """Neighbourhood: only matches whose source points are closer than radius · extent are compared."""
     tol_abs: float = 0.01
     """Length tolerance, absolute part (· extent): covers the matcher's position noise."""
-    tol_rel: float = 0.05
+    tol_rel: float = 0.1
     """Length tolerance, relative part (· source distance): covers stretch and bending."""
     min_support: int = 3
     """A kept match has at least this support (it sits in a consistent group of min_support + 1 matches)."""
