@@ -122,8 +122,8 @@ def test_run_command_end_to_end_with_the_diffpcr_matcher(weights, pair_path, tmp
     out = tmp_path / "run"
     code = cli_main(["run", "--pair", str(pair_path), "--matcher", "diffpcr", "--set", f"matcher.weights={weights}",
                      "--set", "matcher.steps=2", "--set", "matcher.init=backbone", "--set", "matcher.eta=0.5",
-                     "--set", "matcher.threshold=0.0", "--backend", "rigid", "--no-preview", "--out", str(out),
-                     "--quiet"])
+                     "--set", "matcher.threshold=0.0", "--backend", "rigid", "--pruner", "none", "--no-preview",
+                     "--out", str(out), "--quiet"])  # untrained weights: the default pruner would drop every match
     assert code == 0
     data = np.load(out / "correspondences.npz")
     assert data["src_idx"].shape[0] > 0
