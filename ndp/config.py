@@ -183,14 +183,14 @@ PRESETS: dict[str, dict] = {
     },
     # The default with correspondences: mixed, with graduated non-convexity over the pyramid. The
     # Geman-McClure scale starts wide (3x the median residual) and halves per level down to the noise
-    # level (0.02 m, or 1.5x the 30th-percentile residual when the matches are noisier); the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
+    # level 0.02 m (landmark_noise_factor > 0 would stop it at the residuals' own noise level instead: it
+    # broke the chamfer fallback and the 80 %-outlier case, tests/ndp); the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
     # pulling; fewer than 8 landmarks that agree with the result -> chamfer-only refit. Chosen on the
     # synthetic validation split (docs/PRUNING.md).
     "robust": {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
-        "landmark_scale_decay": 0.5, "landmark_noise_factor": 1.5, "landmark_noise_quantile": 0.3,
-        "landmark_normalize": True, "use_confidence": True,
+        "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0,
     },
 }

@@ -2,6 +2,8 @@
 # Use with --config configs/pipeline/default.yaml and override with --set key=value.
 matcher:
   name: diffpcr   # the shipped weights; `none` = chamfer-only NDP
+pruner:
+  name: consistency   # drops matches inconsistent with a smooth deformation; `none` keeps all
 backend:
   name: ndp
 seed: 0

@@ -279,7 +279,7 @@ def test_noise_floor_keeps_the_scale_at_the_residuals_noise_level():
     idx = torch.arange(0, 300, 2)
     gen = torch.Generator().manual_seed(5)
     tgt_l = gt[idx] + 0.06 * torch.nn.functional.normalize(torch.randn(len(idx), 3, generator=gen), dim=1)
-    cfg = preset("robust", levels=6, max_iters=3)  # every match 6 cm off: the noise level is 6 cm, not 2 cm
+    cfg = preset("robust", levels=6, max_iters=3, landmark_noise_factor=1.5)  # every match 6 cm off: noise level 6 cm
     scales = NDPOptimizer(cfg).fit(src, tgt, src[idx], tgt_l).diagnostics["robust_scale"]
     assert min(scales) > 1.5 * 0.05, scales  # the 30th-percentile residual stays near 6 cm in 3 steps per level
     exact = NDPOptimizer(cfg).fit(src, tgt, src[idx], gt[idx]).diagnostics["robust_scale"]
