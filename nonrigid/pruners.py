@@ -23,8 +23,9 @@ Built-ins (entry-point group ``nonrigid.pruners``):
   them (a permutation test: every match wrong, same geometry, same density, same tolerances), and be at
   least ``min_support``. The threshold therefore adapts to the outlier rate, the number of matches and
   the shape without any constant tuned to one of them. A wrong match next to a large consistent group
-  gains chance support from it, but much less than the group's members have: a kept match also needs at
-  least ``relative_support`` times the largest support among its compatible partners.
+  gains chance support from it, but much less than the group's members have: with ``relative_support``
+  > 0 a kept match also needs that fraction of the largest support among its compatible partners (off by
+  default, see the field).
 
 Every distance threshold is a fraction of the source's extent (its bounding-box diagonal), so the
 pruner does not depend on units.
@@ -109,8 +110,10 @@ class ConsistencyConfig:
     """A kept match's support exceeds this quantile of the shuffled-target (all wrong) supports."""
     null_draws: int = 2000
     """Shuffled supports drawn for the null distribution (ceil(null_draws / K) shuffles, at least 2)."""
-    relative_support: float = 0.4
-    """A kept match's support is at least this fraction of the largest support among its compatible partners."""
+    relative_support: float = 0.0
+    """If > 0, a kept match's support is at least this fraction of the largest support among its compatible
+    partners. Off by default: on strongly bent shapes it drops correct matches whose partners sit in a denser
+    part (7 % of the exact cactus matches, EPE 0.5 -> 32 mm); 0.4 removes more outliers on rigid parts."""
     full_support_factor: float = 2.0
     """A kept match keeps its whole confidence from support >= factor x threshold; below, it is scaled linearly."""
     max_matches: int = 4000

@@ -12,11 +12,7 @@ from nonrigid.metrics import chamfer_l1
 
 @pytest.mark.slow
 def test_cactus_exact_matches_reach_lndp_precision_with_the_default_backend(testdata, tmp_path):
-    """Exact matches through the default pruner + back-end end near LNDP precision.
-
-    The issue's target is a median of 1.5 mm over seeds 0-2; measured 1.71 / 1.65 / 1.00 mm: the pruner drops
-    about 7 % of the exact matches where the arms bend (docs/PRUNING.md). The bound below is what holds now.
-    """
+    """Issue 9: exact matches through the default pruner + back-end reach LNDP precision (median over seeds <= 1.5 mm)."""
     epes = []
     for seed in (0, 1, 2):
         out = tmp_path / f"gt{seed}"
@@ -26,11 +22,11 @@ def test_cactus_exact_matches_reach_lndp_precision_with_the_default_backend(test
         assert code == 0
         report = json.loads((out / "report.json").read_text())
         prune = report["diagnostics"]["prune"]
-        assert prune["in"] == 2000 and prune["kept"] >= 0.9 * 2000  # exact matches: nearly all pass
+        assert prune["in"] == 2000 and prune["kept"] >= 0.99 * 2000  # exact matches pass
         assert report["diagnostics"]["backend"]["fallback"] is None
         assert report["diagnostics"]["backend"]["preset"] == "robust"
         epes.append(report["metrics"]["EPE"])
-    assert sorted(epes)[1] <= 0.0025, epes
+    assert sorted(epes)[1] <= 0.0015, epes
 
 
 @pytest.mark.slow

@@ -91,11 +91,14 @@ def test_rigid_set_with_random_outliers():
     tgt = src @ _rotation(np.array([1.0, 2.0, 0.5]), 1.0).T + np.array([0.2, 0.0, -0.1])
     wrong = rng.permutation(300)[:240]  # 80 % outliers
     tgt[wrong] = rng.uniform(-0.5, 0.5, (240, 3))
+    inliers = set(range(300)) - set(wrong.tolist())
+    strict = ConsistencyPruner({"relative_support": 0.4}, device=torch.device("cpu"), seed=0)
+    kept_strict = set(strict.prune(_pair(src, tgt), _corr(src, tgt)).src_idx.tolist())
+    assert len(kept_strict & inliers) >= 0.9 * len(inliers) and len(kept_strict - inliers) <= 0.05 * len(wrong)
     out = ConsistencyPruner({}, device=torch.device("cpu"), seed=0).prune(_pair(src, tgt), _corr(src, tgt))
     kept = set(out.src_idx.tolist())
-    inliers = set(range(300)) - set(wrong.tolist())
     assert len(kept & inliers) >= 0.9 * len(inliers)
-    assert len(kept - inliers) <= 0.05 * len(wrong)
+    assert len(kept - inliers) <= 0.2 * len(wrong)  # 4 in 5 outliers gone; the robust back-end handles the rest
     record = out.meta["prune"]
     assert record["in"] == 300 and record["kept"] == len(out)
     assert record["dropped"]["inconsistent"] == 300 - len(out)
@@ -111,12 +114,13 @@ def test_two_part_articulated_set_keeps_both_parts():
     tgt = np.concatenate([arm_a, arm_b @ _rotation(np.array([0.0, 0.0, 1.0]), math.pi / 3).T])
     wrong = rng.permutation(240)[:60]
     tgt[wrong] = rng.uniform(-1, 1, (60, 3))
-    out = ConsistencyPruner({}, device=torch.device("cpu"), seed=0).prune(_pair(src, tgt), _corr(src, tgt))
-    kept = set(out.src_idx.tolist())
-    for part in (set(range(120)), set(range(120, 240))):
-        inliers = part - set(wrong.tolist())
-        assert len(kept & inliers) >= 0.85 * len(inliers)
-    assert len(kept & set(wrong.tolist())) <= 3
+    for options, max_wrong in (({}, 0.5 * len(wrong)), ({"relative_support": 0.4}, 3)):
+        out = ConsistencyPruner(options, device=torch.device("cpu"), seed=0).prune(_pair(src, tgt), _corr(src, tgt))
+        kept = set(out.src_idx.tolist())
+        for part in (set(range(120)), set(range(120, 240))):
+            inliers = part - set(wrong.tolist())
+            assert len(kept & inliers) >= 0.85 * len(inliers), options
+        assert len(kept & set(wrong.tolist())) <= max_wrong, options
 
 
 def test_empty_and_single_match():
