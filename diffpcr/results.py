@@ -874,11 +874,13 @@ def _weights_info(path: Path, sha: str) -> dict:
     info = {"path": str(path), "sha256": sha[:12], "card": _model_card(path)}
     try:
         ckpt = load_checkpoint(path)
-        payload = ckpt.payload
+        # a training checkpoint keeps step / epoch / data at its top level; the exported, shipped form
+        # (diffpcr.export) keeps them under "provenance"
+        payload = ckpt.payload if ckpt.payload.get("step") is not None else (ckpt.payload.get("provenance") or {})
+        data = payload.get("data") or {}
         info.update(preset=ckpt.config.preset, use_timestep=bool(ckpt.config.denoiser.use_timestep),
                     step=payload.get("step"), epoch=payload.get("epoch"),
-                    training_data=_plain((payload.get("data") or {}).get("train_split")
-                                         or (payload.get("data") or {}).get("data")))
+                    training_data=_plain(data.get("train_split") or data.get("data")))
     except InputError as exc:
         info["error"] = exc.message
     return info

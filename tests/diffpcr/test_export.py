@@ -55,3 +55,18 @@ def test_cli_bad_input_is_exit_code_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "missing.pt" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_results_page_reads_the_exported_provenance_and_warns_on_trained_on_test(training_checkpoint, tmp_path):
+    """The shipped (exported) weights keep step / epoch / data under provenance: the page must read them there."""
+    from diffpcr.results import _warnings, _weights_info
+
+    path, _ = training_checkpoint
+    out = tmp_path / "w.pt"
+    export_weights(path, out)
+    info = _weights_info(out, sha256(out))
+    assert (info["step"], info["epoch"], info["training_data"]) == (40, 2, "DIR")
+    assert _weights_info(path, sha256(path))["step"] == 40  # the training checkpoint as before
+    sections = {"4dmatch": {"selection": {"root": "DIR"}}, "cactus": {"selection": {"root": "elsewhere"}}}
+    lines = _warnings(info, None, sections)
+    assert len(lines) == 1 and "trained on `DIR`" in lines[0] and "4dmatch" in lines[0]
