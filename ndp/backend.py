@@ -38,10 +38,11 @@ class NDPBackend:
     back-end picks ``reference_consecutive`` (chamfer NDP with the stall counter reset after
     progress: on the cactus pair median EPE 10.9 mm over seeds 0-2 against 16.9 mm for the exact
     reference rule, docs/NDP.md; ``--set backend.preset=reference`` gives the reference's
-    cumulative counter) when it gets no correspondences and ``mixed``
-    (confidence-weighted Geman-McClure landmark loss plus a truncated chamfer term for the parts the
-    correspondences do not cover) when it gets a ``Correspondences`` object, even an empty one (then the
-    optimiser falls back to chamfer with a warning and records it). ``loss: auto`` resolves to
+    cumulative counter) when it gets no correspondences and ``robust`` (confidence-weighted
+    Geman-McClure landmarks whose scale anneals over the pyramid, plus a truncated chamfer term for the
+    parts the correspondences do not cover; docs/PRUNING.md) when it gets a ``Correspondences`` object.
+    With fewer than ``min_trusted_landmarks`` usable matches, or fewer that agree with the robust fit, it
+    returns the chamfer-only fit of ``reference_consecutive`` with a warning and records why. ``loss: auto`` resolves to
     chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
     ``seed`` is used unless the options set ``seed``.
     """
