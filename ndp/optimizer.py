@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence
 import torch
 
 from .config import NDPConfig
-from .losses import ChamferTarget, landmark_loss
+from .losses import ChamferTarget, landmark_loss, residual_norms
 from .pyramid import NeuralDeformationPyramid
 
 __all__ = ["EarlyStopper", "DeformationResult", "NDPOptimizer", "resolve_loss_mode", "Callback"]
@@ -282,7 +282,7 @@ class NDPOptimizer:
         if use_landmarks and cfg.landmark_loss != "l2":
             diagnostics["robust_scale"] = robust_scales
         if use_landmarks:
-            residuals = (src_l - tgt_l).norm(dim=1)  # (K,) after the last level
+            residuals = residual_norms(src_l, tgt_l)  # (K,) after the last level
             trust_radius = cfg.trust_factor * robust_scales[-1]
             diagnostics["landmarks_trusted"] = int((residuals < trust_radius).sum())
             diagnostics["trust_radius"] = float(trust_radius)
@@ -296,7 +296,7 @@ class NDPOptimizer:
         cfg = self.cfg
         if cfg.landmark_loss == "l2":
             return cfg.landmark_scale
-        residuals = (src_l - tgt_l).square().sum(1).sqrt()  # (K,) at this level's start
+        residuals = residual_norms(src_l, tgt_l)  # (K,) at this level's start
         floor = cfg.landmark_scale
         if cfg.landmark_noise_factor > 0 and residuals.numel():
             noise = float(residuals.quantile(cfg.landmark_noise_quantile))
