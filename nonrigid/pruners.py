@@ -196,6 +196,13 @@ class ConsistencyPruner:
         self.cfg = build_dataclass(ConsistencyConfig, options, "pruner")
         self.seed = int(seed)
 
+    def support(self, src_points: torch.Tensor, tgt_points: torch.Tensor,
+                extent: float) -> tuple[CompatibilityGraph, torch.Tensor]:
+        """(compatibility graph, (K,) clique support) of K matches under this pruner's radius and tolerances."""
+        cfg = self.cfg
+        graph = length_compatibility(src_points, tgt_points, cfg.radius * extent, cfg.tol_abs * extent, cfg.tol_rel)
+        return graph, clique_support(graph.compatible)
+
     def null_threshold(self, src_points: torch.Tensor, tgt_points: torch.Tensor, extent: float,
                        generator: torch.Generator) -> float:
         """The ``null_quantile`` quantile of the supports after shuffling the targets among the matches."""
@@ -204,9 +211,7 @@ class ConsistencyPruner:
         draws = []
         for _ in range(max(2, -(-cfg.null_draws // max(num, 1)))):
             perm = torch.randperm(num, generator=generator).to(tgt_points.device)
-            graph = length_compatibility(src_points, tgt_points[perm], cfg.radius * extent, cfg.tol_abs * extent,
-                                         cfg.tol_rel)
-            draws.append(clique_support(graph.compatible).float())
+            draws.append(self.support(src_points, tgt_points[perm], extent)[1].float())
         return float(torch.cat(draws).quantile(cfg.null_quantile))
 
     def prune(self, pair: PointCloudPair, corr: Correspondences) -> Correspondences:
@@ -224,8 +229,7 @@ class ConsistencyPruner:
         extent = cloud_extent(pair.src)
         src_points = corr.src_points[candidates].float()
         tgt_points = corr.tgt_points[candidates].float()
-        graph = length_compatibility(src_points, tgt_points, cfg.radius * extent, cfg.tol_abs * extent, cfg.tol_rel)
-        support = clique_support(graph.compatible)  # (C,)
+        graph, support = self.support(src_points, tgt_points, extent)  # support: (C,)
         threshold = float(cfg.min_support)
         if candidates.numel() > 1:
             from .io import pair_seed
