@@ -48,6 +48,7 @@ __all__ = [
     "resolve_config",
     "Pipeline",
     "evaluate",
+    "correspondence_metrics",
     "export_result",
     "ensure_writable_dir",
     "environment_versions",
@@ -260,8 +261,7 @@ class Pipeline:
         t0 = time.perf_counter()
         metrics = evaluate(pair, flow, raw_corr if uses_matches else None, self.eval_cfg)
         if metrics is not None and uses_matches:
-            pruned = evaluate(pair, flow, corr, self.eval_cfg)
-            metrics["pruned"] = {key: pruned[key] for key in ("IR", "NFMR", "num_correspondences")}
+            metrics["pruned"] = correspondence_metrics(pair, corr, self.eval_cfg)
         timings["evaluate"] = time.perf_counter() - t0
         from .metrics import chamfer_l1
 
@@ -288,7 +288,7 @@ def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspond
     num_correspondences}`` with EPE in metres and the rest in percent; IR/NFMR are None without
     correspondences.
     """
-    from .metrics import coarse_gt_target, inlier_ratio, nfmr, registration_metrics
+    from .metrics import registration_metrics
 
     cfg = cfg or EvalConfig()
     if not pair.has_gt:
@@ -297,8 +297,18 @@ def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspond
     sub = registration_metrics(flow, gt_flow, pair.vis_mask)  # full / vis / occ
     out: dict = dict(sub["full"])
     out["vis"], out["occ"] = sub["vis"], sub["occ"]
-    out["IR"] = out["NFMR"] = None
-    out["num_correspondences"] = 0 if corr is None else len(corr)
+    out.update(correspondence_metrics(pair, corr, cfg))
+    return out
+
+
+def correspondence_metrics(pair: PointCloudPair, corr: Optional[Correspondences],
+                           cfg: EvalConfig | None = None) -> dict:
+    """``{IR, NFMR, num_correspondences}`` of ``corr`` against the pair's ground truth (IR / NFMR None without
+    correspondences); the pair must have ground truth."""
+    from .metrics import coarse_gt_target, inlier_ratio, nfmr
+
+    cfg = cfg or EvalConfig()
+    out: dict = {"IR": None, "NFMR": None, "num_correspondences": 0 if corr is None else len(corr)}
     if corr is not None:
         rot, trans = pair.gt_rigid()
         gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
