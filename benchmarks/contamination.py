@@ -36,7 +36,6 @@ import numpy as np
 import torch
 
 from nonrigid.errors import InputError
-from nonrigid.evaluation import append_result, read_results
 from nonrigid.fsutil import write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
@@ -55,8 +54,6 @@ METHODS = {
 }
 METHOD_LABELS = {"default": "default (consistency pruner + ndp robust)", "no_pruner": "no pruner (ndp robust)",
                  "lndp": "LNDP (no pruner, L2 landmarks)", "chamfer": "chamfer only (--matcher none)"}
-CACTUS_POSES = ((5, 13), (0, 4), (8, 12), (14, 18), (2, 6), (10, 15))
-CACTUS_EXTENT = 1.5
 
 
 def contaminate(pair: PointCloudPair, corr: Correspondences, fraction: float, kind: str,
@@ -115,11 +112,13 @@ def _synthetic_sets(data: dict, split: str, pairs: int) -> dict:
 def _cactus_set(testdata: Path, cache: Path, pairs: int) -> Optional[dict]:
     from nonrigid.convert import convert_meshes
 
+    from diffpcr.results import CACTUS_EXTENT, cactus_pose_pairs
+
     folder = testdata / "cactus"
     if pairs == 0 or not (folder / "cactus0.ply").is_file():
         return None
     out, commands = [], []
-    for i, (a, b) in enumerate(CACTUS_POSES[:pairs]):
+    for i, (a, b) in enumerate(cactus_pose_pairs(pairs)):
         path = cache / "cactus" / f"cactus{a}_cactus{b}_seed{i}_extent{CACTUS_EXTENT:g}.npz"
         commands.append(" ".join(shlex.quote(p) for p in [
             "nonrigid", "convert", "meshes", str(folder / f"cactus{a}.ply"), str(folder / f"cactus{b}.ply"),
@@ -179,7 +178,8 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
                        settings=settings_hash)
         row = cache.get(key)
         if row is None:
-            row = {"key": key, "pair": name, "method": method, "kind": kind, "fraction": fraction, **fn()}
+            row = {"key": key, "status": "ok", "pair": name, "method": method, "kind": kind, "fraction": fraction,
+                   **fn()}
             cache.put(row)
             log(f"  {name} {method:9s} {kind:10s} f={fraction:.2f}: EPE {row['EPE'] * 1000:7.1f} mm, "
                 f"AccR {row['AccR']:5.1f} %, kept {row.get('kept')}, {row['seconds']:.1f} s")
@@ -198,30 +198,12 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
     return rows
 
 
-class _Cache:
-    def __init__(self, folder: Path) -> None:
-        folder.mkdir(parents=True, exist_ok=True)
-        self.path = folder / "rows.jsonl"
-        self.rows = {row["key"]: row for row in read_results(self.path)}
-
-    def get(self, key: str) -> Optional[dict]:
-        return self.rows.get(key)
-
-    def put(self, row: dict) -> None:
-        append_result(self.path, row)
-        self.rows[row["key"]] = row
-
-
 def _settings_hash() -> str:
-    """Changes whenever a default that decides the rows changes (pruner and back-end presets)."""
-    from dataclasses import asdict
+    """Changes whenever a default that decides the rows changes (the results page's digest of the NDP presets,
+    the pruner settings and the pipeline defaults) or this benchmark's own settings do."""
+    from diffpcr.results import _defaults_digest
 
-    from ndp.config import PRESETS
-    from nonrigid.pipeline import DEFAULT_CONFIG
-    from nonrigid.pruners import ConsistencyConfig
-
-    return _row_key(pruner=asdict(ConsistencyConfig()), presets=PRESETS, defaults=DEFAULT_CONFIG,
-                    num=NUM_MATCHES, shift=SHIFT, methods=METHODS)
+    return _row_key(defaults=_defaults_digest(), num=NUM_MATCHES, shift=SHIFT, methods=METHODS)
 
 
 # ------------------------------------------------------------------------------------------------- summary
@@ -375,7 +357,9 @@ def bench_contamination(config: dict, repeats: int, testdata: Path, quiet: bool,
             sets["cactus"] = cactus
     if not sets:
         raise InputError("--data", "no data: give --data 4dmatch=FOLDER (4DMatch-format) and/or --testdata with cactus/")
-    cache = _Cache(cache_dir)
+    from diffpcr.results import RowCache
+
+    cache = RowCache(cache_dir)
     pipelines = _pipelines(config)
     settings = _settings_hash()
     started = time.time()
@@ -394,6 +378,7 @@ def bench_contamination(config: dict, repeats: int, testdata: Path, quiet: bool,
                                  "summary": summary, "checks": check_criteria(summary), "rows": rows}
     results["seconds"] = time.time() - started
     if split == "test":
+        out.mkdir(parents=True, exist_ok=True)
         write_json(out / "contamination.json", results)
         write_text(out / "CONTAMINATION.md", render(results))
         _plot(results, out / "img" / "contamination.png")
