@@ -40,6 +40,8 @@ from nonrigid.fsutil import write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
 
+from .options import data_folders
+
 __all__ = ["FRACTIONS", "KINDS", "METHODS", "contaminate", "bench_contamination", "check_criteria"]
 
 FRACTIONS = (0.0, 0.5, 0.8, 0.9, 0.95)
@@ -112,7 +114,7 @@ def _synthetic_sets(data: dict, split: str, pairs: int) -> dict:
 def _cactus_set(testdata: Path, cache: Path, pairs: int) -> Optional[dict]:
     from nonrigid.convert import convert_meshes
 
-    from diffpcr.results import CACTUS_EXTENT, cactus_pose_pairs
+    from .results import CACTUS_EXTENT, cactus_pose_pairs
 
     folder = testdata / "cactus"
     if pairs == 0 or not (folder / "cactus0.ply").is_file():
@@ -201,7 +203,7 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
 def _settings_hash() -> str:
     """Changes whenever a default that decides the rows changes (the results page's digest of the NDP presets,
     the pruner settings and the pipeline defaults) or this benchmark's own settings do."""
-    from diffpcr.results import _defaults_digest
+    from .results import _defaults_digest
 
     return _row_key(defaults=_defaults_digest(), num=NUM_MATCHES, shift=SHIFT, methods=METHODS)
 
@@ -333,31 +335,32 @@ def render(results: dict) -> str:
 
 def _command(options: dict) -> str:
     parts = ["nonrigid", "bench", "--only", "contamination"]
-    for name, folder in options.get("data", {}).items():
+    for name, folder in data_folders(options).items():
         parts += [f"--data-{name}", str(folder)]
-    for flag in ("pairs", "cactus_pairs", "split", "out", "cache"):
+    for flag in ("pairs", "cactus_pairs", "split", "docs", "cache"):
         if options.get(flag) is not None:
-            parts += ["--docs" if flag == "out" else f"--{flag.replace('_', '-')}", str(options[flag])]
+            parts += [f"--{flag.replace('_', '-')}", str(options[flag])]
     return " ".join(shlex.quote(p) for p in parts)
 
 
 def bench_contamination(config: dict, repeats: int, testdata: Path, quiet: bool, options: Optional[dict] = None) -> dict:
-    """The benchmark (module docstring). options: data {name: folder}, pairs, cactus_pairs, split, out, cache."""
+    """The benchmark (module docstring). options: the parsed ``bench`` options (benchmarks.options): data_4dmatch,
+    data_4dlomatch, pairs, cactus_pairs, split, docs, cache."""
     options = dict(options or {})
     split = options.get("split") or "test"
     pairs = int(options.get("pairs") or 3)
     cactus_pairs = int(options["cactus_pairs"]) if options.get("cactus_pairs") is not None else pairs
-    out = Path(options.get("out") or "docs")
+    out = Path(options.get("docs") or "docs")
     cache_dir = Path(options.get("cache") or "out/contamination_cache")
     log = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
-    sets = _synthetic_sets(options.get("data", {}), split, pairs)
+    sets = _synthetic_sets(data_folders(options), split, pairs)
     if split == "test":
         cactus = _cactus_set(testdata, cache_dir, cactus_pairs)
         if cactus is not None:
             sets["cactus"] = cactus
     if not sets:
         raise InputError("--data", "no data: give --data 4dmatch=FOLDER (4DMatch-format) and/or --testdata with cactus/")
-    from diffpcr.results import RowCache
+    from .results import RowCache
 
     cache = RowCache(cache_dir)
     pipelines = _pipelines(config)

@@ -82,26 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", default=[], help="run only these benchmarks (ndp, ...)")
     p.add_argument("--results", action="store_true",
                    help="write the results page (RESULTS.md, results.json, plots) instead of bench.json")
-    g = p.add_argument_group("data benchmarks (--results: the results page; --only contamination)")
-    g.add_argument("--weights", default=None, help="Diff-PCR checkpoint (default: the shipped weights)")
-    g.add_argument("--ablation-weights", default=None,
-                   help="checkpoint trained with denoiser.use_timestep=false (the timestep-conditioning row)")
-    g.add_argument("--data-4dmatch", default=None, help="4DMatch-format folder; its test split is used")
-    g.add_argument("--data-4dlomatch", default=None, help="4DLoMatch-format folder; its test split is used")
-    g.add_argument("--pairs", type=int, default=None,
-                   help="first N pairs after 4DMatch-F filtering (sorted; default 12 for --results, 3 for contamination)")
-    g.add_argument("--split", default=None, choices=["val", "test"],
-                   help="contamination: split of the --data-* folders (default test; val writes no page)")
-    g.add_argument("--docs", default=None, help="contamination: folder of its page, JSON and plot (default docs)")
-    g.add_argument("--steps-list", default="1,2,3,10,20,50,100", help="reverse-step counts of the matcher table")
-    g.add_argument("--cactus-pairs", type=int, default=None,
-                   help="cactus pose pairs rendered as partial views (default 6 for --results, 3 for contamination)")
-    g.add_argument("--cactus-extent", type=float, default=1.5, help="largest side of the rescaled cactus (metres)")
-    g.add_argument("--sections", default=None,
-                   help="comma list of 4dmatch,4dlomatch,cactus,moose to (re)measure; others are kept from "
-                        "OUT/results.json")
-    g.add_argument("--cache", default=None,
-                   help="folder of rendered inputs and finished rows, reused by reruns (default out/results_cache)")
+    _register_bench_options(p)
     p.set_defaults(func=cmd_bench)
 
     from .synth.cli import register as register_synth
@@ -127,6 +108,23 @@ def _register_plugin_commands(sub) -> None:
             p.set_defaults(func=lambda args, exc=exc, name=ep.name: _unavailable(name, exc))
             continue
         register(sub, [_common()])  # a fresh parent each: argparse's resolve handler mutates it
+
+
+def _register_bench_options(parser) -> None:
+    """Options of benchmarks contributed by plugin packages (``nonrigid.bench_options``: ``fn(parser)``).
+
+    The parsed values reach every benchmark that takes ``options`` as ``vars(args)``, and the
+    ``--results`` report as ``args``; nonrigid itself declares only the options all benchmarks share.
+    """
+    from importlib import metadata
+
+    for ep in sorted(metadata.entry_points(group="nonrigid.bench_options"), key=lambda e: e.name):
+        try:
+            add = ep.load()
+        except ImportError as exc:
+            log.debug("bench options %s unavailable: %s", ep.name, exc)
+            continue
+        add(parser)
 
 
 def _unavailable(name: str, exc: Exception) -> int:
@@ -277,10 +275,7 @@ def cmd_bench(args) -> int:
     if args.results:
         return _run_report("results", args)
     config = _config(args)
-    data = {name: folder for name, folder in (("4dmatch", args.data_4dmatch), ("4dlomatch", args.data_4dlomatch))
-            if folder}
-    options = {"data": data, "pairs": args.pairs, "cactus_pairs": args.cactus_pairs, "split": args.split,
-               "out": args.docs, "cache": args.cache}
+    options = {key: value for key, value in vars(args).items() if key != "func"}
     results = run_bench(config, out=Path(args.out or "."), repeats=args.repeats, testdata=args.testdata,
                         only=args.only, quiet=args.quiet, options=options)
     _print(args, json.dumps(results, indent=2))

@@ -59,7 +59,7 @@ def test_cli_bad_input_is_exit_code_2(tmp_path, capsys):
 
 def test_results_page_reads_the_exported_provenance_and_warns_on_trained_on_test(training_checkpoint, tmp_path):
     """The shipped (exported) weights keep step / epoch / data under provenance: the page must read them there."""
-    from diffpcr.results import _warnings, _weights_info
+    from benchmarks.results import _warnings, _weights_info
 
     path, _ = training_checkpoint
     out = tmp_path / "w.pt"

@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from diffpcr.figures import plot_metric_vs_steps, render_sampling_steps
+from benchmarks.figures import plot_metric_vs_steps, render_sampling_steps
 from diffpcr.model import match_pair
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz

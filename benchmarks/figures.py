@@ -25,7 +25,7 @@ from nonrigid.metrics import coarse_gt_target, inlier_ratio
 from nonrigid.types import PointCloudPair
 from nonrigid.viz import _IMAGE_FORMATS, _image_path, _numpy, _point_size, _view, check_offscreen_rendering
 
-from .model import DiffPCR, encode_pair, extract_correspondences, inference
+from diffpcr.model import DiffPCR, encode_pair, extract_correspondences, inference
 
 __all__ = ["plot_metric_vs_steps", "render_sampling_steps", "INLIER_COLOR", "OUTLIER_COLOR", "CLOUD_COLOR"]
 

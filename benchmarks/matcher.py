@@ -26,9 +26,9 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .config import DiffPCRConfig, presets
-from .model import DiffPCR, load_model
-from .preprocess import calibrate_neighbour_limits
+from diffpcr.config import DiffPCRConfig, presets
+from diffpcr.model import DiffPCR, load_model
+from diffpcr.preprocess import calibrate_neighbour_limits
 
 __all__ = ["bench_matcher", "procedural_pair", "bench_pair", "time_model"]
 

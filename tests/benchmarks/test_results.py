@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from diffpcr.model import save_checkpoint
-from diffpcr.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, cactus_pose_pairs, check_claims, matcher_settings,
+from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, cactus_pose_pairs, check_claims, matcher_settings,
                              render_page)
 from diffpcr.train import matcher_metrics
 from nonrigid.cli import main
@@ -32,9 +32,9 @@ TINY_NDP = ["--set", "backend.levels=1", "--set", "backend.max_iters=2"]
 @pytest.fixture(scope="module", autouse=True)
 def light_plugins():
     """Keep the CPU cost small: one torch thread, a short CPD fit in the CPD row, and a stand-in for the pyvista
-    rendering of the sampling-steps figure (diffpcr.figures is tested on its own); the stand-in counts its calls."""
-    import diffpcr.figures as figures
-    import diffpcr.results as results_module
+    rendering of the sampling-steps figure (benchmarks.figures is tested on its own); the stand-in counts its calls."""
+    import benchmarks.figures as figures
+    import benchmarks.results as results_module
 
     real_specs = results_module.pipeline_row_specs
     calls = []
@@ -156,7 +156,7 @@ def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
 
 
 def test_rerun_with_the_same_cache_computes_nothing(page, inputs, monkeypatch, tmp_path, light_plugins):
-    import diffpcr.results as results_module
+    import benchmarks.results as results_module
     from nonrigid.pipeline import Pipeline
 
     def refuse(*args, **kwargs):

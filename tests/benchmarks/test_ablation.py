@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from diffpcr.ablation import SETTINGS, main, select_test_pairs
+from benchmarks.ablation import SETTINGS, main, select_test_pairs
 from diffpcr.model import save_checkpoint
 from tests.diffpcr.test_model import tiny_config, tiny_model
 from tests.helpers import make_pair_npz

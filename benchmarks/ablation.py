@@ -1,6 +1,6 @@
 """Timestep-conditioning ablation at an equal training budget: matcher IR / NFMR of two checkpoints.
 
-    python -m diffpcr.ablation --with-t RUN_A/ckpt.pt --without-t RUN_B/best.pt \
+    python -m benchmarks.ablation --with-t RUN_A/ckpt.pt --without-t RUN_B/best.pt \
         --data DATA/s4dm --data DATA/s4dlo --pairs 6
 
 RUN_B is trained with ``--set denoiser.use_timestep=false`` and otherwise the same command, data, seed and
@@ -26,7 +26,7 @@ def select_test_pairs(data: str | Path, count: int) -> list:
     """The first ``count`` 4DMatch-F pairs (default filter) of ``data``'s test split, as PairRef."""
     from nonrigid.fourdmatch import FilterConfig, find_pairs, first_kept
 
-    from .data import split_root
+    from diffpcr.data import split_root
 
     return first_kept(find_pairs(split_root(data, "test")), count, FilterConfig())[0]  # as `bench --results`
 
@@ -35,8 +35,8 @@ def measure(weights: str | Path, refs: list, seed: int = 0) -> dict:
     """{label: {"IR", "NFMR", "num", "seconds"}} means over ``refs`` for one checkpoint."""
     from nonrigid.io import load_4dmatch_npz, pair_seed
 
-    from .model import load_model, match_pair
-    from .train import matcher_metrics
+    from diffpcr.model import load_model, match_pair
+    from diffpcr.train import matcher_metrics
 
     model = load_model(weights)
     out = {}
@@ -53,7 +53,7 @@ def measure(weights: str | Path, refs: list, seed: int = 0) -> dict:
 
 
 def main(argv: Optional[list] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m diffpcr.ablation", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.ablation", description=__doc__.split("\n\n")[0])
     parser.add_argument("--with-t", required=True, help="checkpoint trained with timestep conditioning")
     parser.add_argument("--without-t", required=True, help="the same run with denoiser.use_timestep=false")
     parser.add_argument("--data", action="append", required=True, help="4DMatch-format folder (repeatable)")

@@ -1,0 +1,41 @@
+"""The data options of the benchmarks and of the results page, added to ``nonrigid bench``.
+
+``nonrigid`` itself declares only the options every benchmark shares (``--repeats``, ``--testdata``,
+``--only``, ``--results``); this package contributes the rest through the ``nonrigid.bench_options``
+entry point, and receives them back as a plain dict (``vars(args)``, argparse's attribute names).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["add_bench_options", "data_folders"]
+
+
+def add_bench_options(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("data benchmarks (--results: the results page; --only contamination)")
+    g.add_argument("--weights", default=None, help="Diff-PCR checkpoint (default: the shipped weights)")
+    g.add_argument("--ablation-weights", default=None,
+                   help="checkpoint trained with denoiser.use_timestep=false (the timestep-conditioning row)")
+    g.add_argument("--data-4dmatch", default=None, help="4DMatch-format folder; its test split is used")
+    g.add_argument("--data-4dlomatch", default=None, help="4DLoMatch-format folder; its test split is used")
+    g.add_argument("--pairs", type=int, default=None,
+                   help="first N pairs after 4DMatch-F filtering (sorted; default 12 for --results, 3 for contamination)")
+    g.add_argument("--split", default=None, choices=["val", "test"],
+                   help="contamination: split of the --data-* folders (default test; val writes no page)")
+    g.add_argument("--docs", default=None, help="contamination: folder of its page, JSON and plot (default docs)")
+    g.add_argument("--steps-list", default="1,2,3,10,20,50,100", help="reverse-step counts of the matcher table")
+    g.add_argument("--cactus-pairs", type=int, default=None,
+                   help="cactus pose pairs rendered as partial views (default 6 for --results, 3 for contamination)")
+    g.add_argument("--cactus-extent", type=float, default=1.5, help="largest side of the rescaled cactus (metres)")
+    g.add_argument("--sections", default=None,
+                   help="comma list of 4dmatch,4dlomatch,cactus,moose to (re)measure; others are kept from "
+                        "OUT/results.json")
+    g.add_argument("--cache", default=None,
+                   help="folder of rendered inputs and finished rows, reused by reruns (default out/results_cache)")
+
+
+def data_folders(options: dict) -> dict:
+    """``{"4dmatch": folder, "4dlomatch": folder}`` for the ``--data-*`` options that were given."""
+    return {name: options[key] for name, key in (("4dmatch", "data_4dmatch"), ("4dlomatch", "data_4dlomatch"))
+            if options.get(key)}
