@@ -28,6 +28,7 @@ import torch
 
 from nonrigid.config import build_dataclass
 from nonrigid.errors import InputError
+from nonrigid.fsutil import file_sha256
 from nonrigid.io import pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
 
@@ -86,6 +87,7 @@ class DiffPCRMatcher:
         weights = Path(self.options.weights) if self.options.weights else default_weights()
         self.model: DiffPCR = load_model(weights, self.device, preset=self.options.preset)
         self.weights = weights
+        self.weights_sha256 = file_sha256(weights)
         base = dataclasses.asdict(self.model.cfg.sampler)
         base.update({k: v for k, v in options.items() if k in sampler_keys})
         self.sampler: SamplerConfig = build_dataclass(SamplerConfig, base, "matcher")
@@ -116,6 +118,12 @@ class DiffPCRMatcher:
     def _steps(self) -> int:
         return int(self.sampler.steps)
 
+    def info(self) -> dict:
+        """What ``report.json`` records under ``diagnostics.matcher``: which weights (file and sha256) and settings."""
+        return {"weights": str(self.weights), "weights_sha256": self.weights_sha256, "steps": self._steps(),
+                "init": self.sampler.init if self._steps() else None, "eta": self.sampler.eta if self._steps() else None,
+                "threshold": self.threshold, "mutual": self.mutual, "max_points": self.max_points}
+
     def match(self, pair: PointCloudPair) -> Correspondences:
         """Correspondences between ``pair.src`` and ``pair.tgt`` (indices into them; points = superpoints).
 
@@ -126,6 +134,7 @@ class DiffPCRMatcher:
                           start_step=self.sampler.start_step, threshold=self.threshold, mutual=self.mutual,
                           max_points=self.max_points, seed=seed, matcher=self.name)
         corr.meta["weights"] = str(self.weights)
+        corr.meta["weights_sha256"] = self.weights_sha256
         return corr
 
 

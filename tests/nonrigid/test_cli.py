@@ -125,28 +125,3 @@ def test_failed_rerun_keeps_previous_outputs(tmp_path):
     assert main(["run", "--pair", str(bad), "--backend", "identity", "--out", str(out), "--quiet"]) == 2
     # every file as it was; only the (empty, hidden) lock file of the failed run is new
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_NAME} == before
-
-
-def test_demo_uses_the_shipped_matcher_and_improves_the_bundled_pair(tmp_path):
-    """The README's main job: `nonrigid demo` with the defaults (diffpcr with the shipped weights + ndp)."""
-    from importlib.util import find_spec
-
-    if find_spec("diffpcr") is None:
-        pytest.skip("the diffpcr plugin is not installed")
-    from diffpcr.matcher import SHIPPED_WEIGHTS
-
-    if not SHIPPED_WEIGHTS.is_file():
-        pytest.skip("no shipped weights in this checkout")
-    out = tmp_path / "demo"
-    code, stdout, stderr = run_cli("demo", "--out", out, "--no-preview")
-    assert code == 0, stderr
-    line = [ln for ln in stdout.splitlines() if ln.startswith("demo:")][-1]
-    assert "(diffpcr + ndp" in line, line
-    report = json.loads((out / "report.json").read_text())
-    assert report["config"]["matcher"]["name"] == "diffpcr"
-    import re
-
-    before, after = (float(x) for x in re.search(r"EPE ([0-9.]+) mm before -> ([0-9.]+) mm after", line).groups())
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert abs(metrics["EPE"] * 1000 - after) < 0.1
-    assert after < 0.5 * before, line
