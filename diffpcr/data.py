@@ -29,6 +29,7 @@ import torch
 from nonrigid.errors import InputError
 from nonrigid.fourdmatch import PairRef, find_pairs
 from nonrigid.io import load_4dmatch_npz
+from nonrigid.ops.se3 import uniform_euler_rotation
 from nonrigid.types import PointCloudPair
 
 from .config import BackboneConfig, DiffPCRConfig
@@ -39,7 +40,6 @@ __all__ = [
     "split_root",
     "PairSample",
     "TrainBatch",
-    "random_rotation",
     "augment_pair",
     "FourDMatchPairs",
     "Collate",
@@ -121,18 +121,6 @@ class TrainBatch:
         )
 
 
-def random_rotation(rng: np.random.Generator, max_deg: float = 180.0) -> np.ndarray:
-    """(3, 3) float64 rotation from Euler angles (z, y, x) drawn uniformly in [−max_deg, max_deg]³ degrees.
-
-    ``max_deg`` = 180 is Lepard's augmentation (uniform in [0, 2π)³, the same distribution shifted by 2π).
-    """
-    from scipy.spatial.transform import Rotation
-
-    if not 0.0 <= float(max_deg) <= 180.0:
-        raise ValueError(f"random_rotation needs 0 <= max_deg <= 180, got {max_deg}")
-    return Rotation.from_euler("zyx", (rng.random(3) * 2.0 - 1.0) * math.radians(float(max_deg))).as_matrix()
-
-
 def augment_pair(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -149,7 +137,7 @@ def augment_pair(
     Args:
         src: (N, 3), tgt: (M, 3), s2t_flow: (N, 3), rot: (3, 3), trans: (3,) float64 arrays.
         rng: the sample's generator; rotation_prob: probability of a rotation; noise: amplitude a (metres);
-        rotation_deg: largest Euler angle of the rotation (``random_rotation``).
+        rotation_deg: largest Euler angle of the rotation, degrees (``nonrigid.ops.se3.uniform_euler_rotation``).
 
     Returns:
         (src, tgt, s2t_flow, rot, trans) new arrays with R'·(src' + s2t_flow') + t' = A·(old target position)
@@ -161,7 +149,7 @@ def augment_pair(
     deformed = src + s2t_flow
     rot, trans = rot.copy(), trans.reshape(3).copy()
     if rng.random() < rotation_prob:
-        a = random_rotation(rng, rotation_deg)
+        a = uniform_euler_rotation(rng, math.radians(float(rotation_deg)))
         if rng.random() < 0.5:  # a fair coin: rotate the source ...
             src, deformed = src @ a.T, deformed @ a.T
             rot = rot @ a.T

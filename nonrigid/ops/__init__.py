@@ -6,15 +6,17 @@ from .ransac import RansacResult, ransac_rigid
 from .se3 import (
     apply_transform,
     axis_angle_to_matrix,
+    bounded_angle_rotation,
     invert_transform,
     make_transform,
     matrix_to_axis_angle,
     matrix_to_quaternion,
     orthonormalize,
     quaternion_to_matrix,
-    random_rotation,
     rotation_angle,
     skew,
+    uniform_euler_rotation,
+    uniform_rotation,
 )
 
 __all__ = [
@@ -34,6 +36,8 @@ __all__ = [
     "make_transform",
     "invert_transform",
     "apply_transform",
-    "random_rotation",
+    "uniform_rotation",
+    "bounded_angle_rotation",
+    "uniform_euler_rotation",
     "orthonormalize",
 ]

@@ -3,12 +3,24 @@
 Quaternions are (w, x, y, z), unit norm, with w ≥ 0 wherever this module returns one. Homogeneous
 transforms are (..., 4, 4) with last row [0, 0, 0, 1], named by frame (``T_tgt_src`` maps source
 coordinates into the target frame).
+
+Random rotations, named by their distribution:
+
+- :func:`uniform_rotation` (torch generator): Haar-uniform on SO(3).
+- :func:`bounded_angle_rotation` (numpy generator): uniform axis, angle uniform in [0, max_angle]
+  (the synthetic data generator's joint and rigid motions).
+- :func:`uniform_euler_rotation` (numpy generator): Euler angles (z, y, x) each uniform in
+  [−max_angle, max_angle] (the training augmentation; not Haar-uniform even at max_angle = π).
+
+:func:`skew` and :func:`axis_angle_to_matrix` take a torch tensor or a numpy array and return the same kind.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -21,36 +33,49 @@ __all__ = [
     "make_transform",
     "invert_transform",
     "apply_transform",
-    "random_rotation",
+    "uniform_rotation",
+    "bounded_angle_rotation",
+    "uniform_euler_rotation",
     "orthonormalize",
 ]
 
 
-def skew(v: torch.Tensor) -> torch.Tensor:
-    """[v]× for v: (..., 3) -> (..., 3, 3)."""
-    zero = torch.zeros_like(v[..., 0])
-    x, y, z = v.unbind(-1)
-    return torch.stack(
-        [torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1), torch.stack([-y, x, zero], -1)], -2
+def _namespace(v):
+    """torch for tensors, numpy for everything else (arrays, lists)."""
+    return torch if isinstance(v, torch.Tensor) else np
+
+
+def skew(v):
+    """[v]× for v: (..., 3) -> (..., 3, 3); a tensor gives a tensor, a numpy array a numpy array."""
+    xp = _namespace(v)
+    v = v if xp is torch else np.asarray(v)
+    zero = xp.zeros_like(v[..., 0])
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    return xp.stack(
+        [xp.stack([zero, -z, y], -1), xp.stack([z, zero, -x], -1), xp.stack([-y, x, zero], -1)], -2
     )
 
 
-def axis_angle_to_matrix(v: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
+def axis_angle_to_matrix(v, eps: float = 1e-4):
     """Rodrigues: R = I + (sinθ/θ)[v]× + ((1 − cosθ)/θ²)[v]×², θ = ‖v‖.
 
-    v: (..., 3) axis-angle -> (..., 3, 3). Below θ = ``eps`` the coefficients use their Taylor
-    series (1 − θ²/6 and 1/2 − θ²/24), so θ = 0 gives I with finite gradients (the reference
-    divides by θ and returns NaN there).
+    v: (..., 3) axis-angle -> (..., 3, 3): a tensor gives a tensor (same dtype and device), a numpy
+    array or list gives a float64 numpy array. Below θ = ``eps`` the coefficients use their Taylor
+    series (1 − θ²/6 and 1/2 − θ²/24), so θ = 0 gives I exactly, with finite gradients (the
+    reference divides by θ and returns NaN there).
     """
+    xp = _namespace(v)
+    if xp is np:
+        v = np.asarray(v, dtype=np.float64)
     if v.shape[-1] != 3:
         raise ValueError(f"axis-angle must be (..., 3), got {tuple(v.shape)}")
     theta_sq = (v * v).sum(-1)
     small = theta_sq < eps * eps
-    theta = torch.sqrt(torch.where(small, torch.ones_like(theta_sq), theta_sq))
-    a = torch.where(small, 1 - theta_sq / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta_sq / 24, (1 - torch.cos(theta)) / (theta * theta))
+    theta = xp.sqrt(xp.where(small, xp.ones_like(theta_sq), theta_sq))
+    a = xp.where(small, 1 - theta_sq / 6, xp.sin(theta) / theta)
+    b = xp.where(small, 0.5 - theta_sq / 24, (1 - xp.cos(theta)) / (theta * theta))
     k = skew(v)
-    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(k.shape)
+    eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(k.shape) if xp is torch else np.eye(3)
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
@@ -168,22 +193,50 @@ def apply_transform(transform: torch.Tensor, points: torch.Tensor) -> torch.Tens
     return points @ rot.transpose(-1, -2) + trans[..., None, :]
 
 
-def random_rotation(
+def uniform_rotation(
     generator: Optional[torch.Generator] = None,
     dtype: torch.dtype = torch.float32,
     device: Optional[torch.device | str] = None,
     shape: Sequence[int] = (),
 ) -> torch.Tensor:
-    """Rotations drawn uniformly (Haar measure) on SO(3): (*shape, 3, 3).
+    """Rotations drawn uniformly (Haar measure) on SO(3): (*shape, 3, 3) tensors.
 
     A normalised 4-D standard Gaussian is uniform on the unit quaternion sphere, which covers SO(3)
-    uniformly. Drawn in float64 on the generator's device (or ``device``), then cast.
+    uniformly; the rotation angle θ then has density (1 − cos θ)/π on [0, π]. Drawn in float64 on the
+    generator's device (or ``device``), then cast.
     """
     draw_device = generator.device if generator is not None else device
     quat = torch.randn(*shape, 4, generator=generator, dtype=torch.float64, device=draw_device)
     # A draw of exactly zero has probability 0; the clamp only protects the division.
     quat = quat / quat.norm(dim=-1, keepdim=True).clamp_min(1e-300)
     return quaternion_to_matrix(quat).to(dtype=dtype, device=device if device is not None else draw_device)
+
+
+def bounded_angle_rotation(rng: np.random.Generator, max_angle: float) -> np.ndarray:
+    """(3, 3) float64 rotation about a uniformly random axis by an angle uniform in [0, ``max_angle``] radians.
+
+    Draws, in this order, ``rng.standard_normal(3)`` (the axis) and ``rng.uniform(0, max_angle)`` (the angle);
+    the synthetic pairs depend on that order. Rodrigues switches to its series below 1e-6 rad.
+    """
+    if not max_angle >= 0:
+        raise ValueError(f"bounded_angle_rotation needs max_angle >= 0, got {max_angle}")
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    return axis_angle_to_matrix(axis * rng.uniform(0.0, max_angle), eps=1e-6)
+
+
+def uniform_euler_rotation(rng: np.random.Generator, max_angle: float = math.pi) -> np.ndarray:
+    """(3, 3) float64 rotation R = Rz(a)·Ry(b)·Rx(c) (scipy's intrinsic "zyx"), with a, b, c drawn independently
+    and uniformly in [−``max_angle``, ``max_angle``] radians by one ``rng.random(3)``.
+
+    ``max_angle`` = π is Lepard's 4DMatch augmentation (Euler angles uniform in [0, 2π)³, the same distribution
+    shifted by 2π). This is not the Haar measure (use :func:`uniform_rotation` for that).
+    """
+    from scipy.spatial.transform import Rotation
+
+    if not 0.0 <= float(max_angle) <= math.pi:
+        raise ValueError(f"uniform_euler_rotation needs 0 <= max_angle <= pi, got {max_angle}")
+    return Rotation.from_euler("zyx", (rng.random(3) * 2.0 - 1.0) * float(max_angle)).as_matrix()
 
 
 def orthonormalize(rot: torch.Tensor) -> torch.Tensor:

@@ -23,12 +23,11 @@ from typing import Optional
 
 import numpy as np
 
+from ..ops.se3 import axis_angle_to_matrix, bounded_angle_rotation
 from .shapes import Skeleton
 
 __all__ = [
     "FAMILIES",
-    "rotvec_to_matrix",
-    "random_rotation",
     "skinning_weights",
     "forward_kinematics",
     "linear_blend_skinning",
@@ -53,25 +52,8 @@ __all__ = [
 FAMILIES = ("articulated", "embedded", "bend_twist")
 
 
-def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) axis-angle vectors -> (..., 3, 3) rotations (exact at angle 0)."""
-    rotvec = np.asarray(rotvec, dtype=np.float64)
-    theta = np.linalg.norm(rotvec, axis=-1, keepdims=True)[..., None]  # (..., 1, 1)
-    x, y, z = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
-    zero = np.zeros_like(x)
-    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(rotvec.shape[:-1] + (3, 3))
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
-def random_rotation(rng: np.random.Generator, max_angle: float) -> np.ndarray:
-    """(3, 3) rotation about a uniformly random axis by an angle uniform in [0, max_angle]."""
-    axis = rng.standard_normal(3)
-    axis /= np.linalg.norm(axis)
-    return rotvec_to_matrix(axis * rng.uniform(0.0, max_angle))
+#: Below this rotation angle (rad) Rodrigues uses its Taylor series; the pairs were generated with it.
+_SERIES_BELOW = 1e-6
 
 
 def _capsule_distances(points: np.ndarray, skeleton: Skeleton) -> np.ndarray:
@@ -155,14 +137,16 @@ def sample_pose(skeleton: Skeleton, rng: np.random.Generator, amplitude: float =
         axis = skeleton.hinge_axes[b]
         if np.linalg.norm(axis) == 0:
             if flex_hi > 0:
-                rots[b] = random_rotation(rng, flex_hi)
+                rots[b] = bounded_angle_rotation(rng, flex_hi)
             continue
-        rot = rotvec_to_matrix(axis * rng.uniform(flex_lo, flex_hi)) if flex_hi > flex_lo else np.eye(3)
+        rot = np.eye(3)
+        if flex_hi > flex_lo:
+            rot = axis_angle_to_matrix(axis * rng.uniform(flex_lo, flex_hi), _SERIES_BELOW)
         swing_lo, swing_hi = amplitude * skeleton.swing[b]
         swing_axis = np.cross(skeleton.tails[b] - skeleton.heads[b], axis)
         if swing_hi > swing_lo and np.linalg.norm(swing_axis) > 1e-9:
             swing_axis /= np.linalg.norm(swing_axis)
-            rot = rotvec_to_matrix(swing_axis * rng.uniform(swing_lo, swing_hi)) @ rot
+            rot = axis_angle_to_matrix(swing_axis * rng.uniform(swing_lo, swing_hi), _SERIES_BELOW) @ rot
         rots[b] = rot
     return rots
 
@@ -370,7 +354,7 @@ def sample_embedded(vertices, rng, amplitude: float = 1.0, amps: FamilyAmplitude
     length = amps.embedded_length * extent
     angle = amplitude * np.deg2rad(amps.embedded_angle_deg) * rng.uniform(0.4, 1.0)
     shift = amplitude * amps.embedded_shift * extent * rng.uniform(0.4, 1.0)
-    rotations = rotvec_to_matrix(angle * _smooth_field(nodes, length, rng))
+    rotations = axis_angle_to_matrix(angle * _smooth_field(nodes, length, rng), _SERIES_BELOW)
     translations = shift * _smooth_field(nodes, length, rng)
     return EmbeddedGraph(nodes, rotations, translations, sigma)
 
@@ -405,7 +389,7 @@ def sample_rigid(vertices, rng, amplitude: float = 1.0, amps: FamilyAmplitudes =
     direction = rng.standard_normal(3)
     direction /= np.linalg.norm(direction)
     return Rigid(
-        random_rotation(rng, amplitude * np.deg2rad(amps.rigid_angle_deg)),
+        bounded_angle_rotation(rng, amplitude * np.deg2rad(amps.rigid_angle_deg)),
         direction * rng.uniform(0.0, amplitude * amps.rigid_shift),
         vertices.mean(axis=0),
     )

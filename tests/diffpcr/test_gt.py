@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from nonrigid.flow import idw_interpolate
-from nonrigid.ops import random_rotation
+from nonrigid.ops import uniform_rotation
 from diffpcr.gt import coarse_gt_flow, coarse_gt_matrix, gt_warp, mutual_nn_matrix
 
 
@@ -66,7 +66,7 @@ def test_gt_matrix_recovers_a_known_permutation():
     dense = torch.rand(n_dense, 3, generator=gen, dtype=torch.float64)
     dflow = 0.05 * torch.sin(3 * dense)  # smooth deformation
     nodes = dense[torch.randperm(n_dense, generator=gen)[:n]]  # coarse nodes on dense points: IDW is exact there
-    rot = random_rotation(gen, dtype=torch.float64)
+    rot = uniform_rotation(gen, dtype=torch.float64)
     trans = torch.tensor([0.3, -0.1, 0.2], dtype=torch.float64)
     # 4DMatch relation: target = R (s + flow) + t
     warped = (nodes + 0.05 * torch.sin(3 * nodes)) @ rot.T + trans
@@ -86,7 +86,7 @@ def test_gt_warp_formula():
     gen = torch.Generator().manual_seed(3)
     c = torch.randn(1, 5, 3, generator=gen, dtype=torch.float64)
     f = torch.randn(1, 5, 3, generator=gen, dtype=torch.float64)
-    rot = random_rotation(gen, dtype=torch.float64)[None]
+    rot = uniform_rotation(gen, dtype=torch.float64)[None]
     t = torch.randn(1, 3, generator=gen, dtype=torch.float64)
     ref = torch.stack([rot[0] @ (c[0, i] + f[0, i]) + t[0] for i in range(5)])
     assert (gt_warp(c, f, rot, t)[0] - ref).abs().max() < 1e-14

@@ -7,7 +7,7 @@ import torch
 import yaml
 
 from nonrigid.errors import InputError
-from nonrigid.ops import random_rotation
+from nonrigid.ops import uniform_rotation
 from diffpcr.config import (DiffPCRConfig, TransformerConfig, from_dict, presets, to_dict, with_compat_official)
 from diffpcr.denoiser import Denoiser
 from diffpcr.lepard import InitialMatch, LepardHead
@@ -29,7 +29,7 @@ def make_coarse(ns=(20, 14), nt=(24, 18), d=D, seed=0, dtype=torch.float64, spre
     for i in range(b):
         s = torch.randn(ns[i], 3, generator=gen, dtype=dtype) * spread
         f = torch.randn(ns[i], d, generator=gen, dtype=dtype)
-        rot = random_rotation(gen, dtype=dtype)
+        rot = uniform_rotation(gen, dtype=dtype)
         k = min(ns[i], nt[i])
         t = torch.randn(nt[i], 3, generator=gen, dtype=dtype) * spread
         t[:k] = s[:k] @ rot.T + 0.1

@@ -6,13 +6,13 @@ import warnings
 
 import torch
 
-from nonrigid.ops import random_rotation, weighted_procrustes
+from nonrigid.ops import uniform_rotation, weighted_procrustes
 from diffpcr.soft_procrustes import soft_procrustes, warp_points
 
 
 def make_pair(n=30, m=36, seed=0, noise=0.0, background=0.02):
     gen = torch.Generator().manual_seed(seed)
-    rot = random_rotation(gen, dtype=torch.float64)
+    rot = uniform_rotation(gen, dtype=torch.float64)
     trans = torch.randn(3, generator=gen, dtype=torch.float64)
     src = torch.randn(n, 3, generator=gen, dtype=torch.float64)
     tgt = torch.randn(m, 3, generator=gen, dtype=torch.float64) * 2

@@ -15,11 +15,12 @@ import pytest
 import torch
 
 from diffpcr.config import presets
-from diffpcr.data import FourDMatchPairs, augment_pair, random_rotation, split_root
+from diffpcr.data import FourDMatchPairs, augment_pair, split_root
 from diffpcr.model import DiffPCR, load_checkpoint
 from diffpcr.train import TrainOptions, build_optimizer, build_scheduler, train
 from nonrigid.cli import main as cli_main
 from nonrigid.errors import InputError
+from nonrigid.ops import uniform_euler_rotation
 from tests.diffpcr.test_model import TINY_D, pair_folder, tiny_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -62,7 +63,7 @@ def test_augmentation_keeps_the_4dmatch_relation(seed):
     src = rng.normal(size=(50, 3))
     tgt = rng.normal(size=(40, 3))
     flow = 0.05 * rng.normal(size=(50, 3))
-    rot, trans = random_rotation(rng), rng.normal(size=3)
+    rot, trans = uniform_euler_rotation(rng), rng.normal(size=3)
     target_of_src = _relation(src, flow, rot, trans)
     gen = np.random.default_rng(seed)
     s2, t2, f2, r2, tr2 = augment_pair(src, tgt, flow, rot, trans, gen, rotation_prob=1.0, noise=0.0)

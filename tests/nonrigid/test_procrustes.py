@@ -8,12 +8,12 @@ import warnings
 import pytest
 import torch
 
-from nonrigid.ops import axis_angle_to_matrix, random_rotation, weighted_procrustes
+from nonrigid.ops import axis_angle_to_matrix, uniform_rotation, weighted_procrustes
 
 
 def make_problem(n=50, seed=0, dtype=torch.float64, batch=()):
     gen = torch.Generator().manual_seed(seed)
-    rot = random_rotation(gen, dtype=torch.float64, shape=batch)
+    rot = uniform_rotation(gen, dtype=torch.float64, shape=batch)
     trans = torch.randn(*batch, 3, generator=gen, dtype=torch.float64)
     src = torch.randn(*batch, n, 3, generator=gen, dtype=torch.float64)
     tgt = src @ rot.transpose(-1, -2) + trans[..., None, :]

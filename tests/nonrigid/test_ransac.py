@@ -7,12 +7,12 @@ import warnings
 import pytest
 import torch
 
-from nonrigid.ops import random_rotation, ransac_rigid, weighted_procrustes
+from nonrigid.ops import ransac_rigid, uniform_rotation, weighted_procrustes
 
 
 def outlier_problem(num=200, outlier_frac=0.6, noise=0.001, seed=0, dtype=torch.float64):
     gen = torch.Generator().manual_seed(seed)
-    rot = random_rotation(gen, dtype=torch.float64)
+    rot = uniform_rotation(gen, dtype=torch.float64)
     trans = torch.randn(3, generator=gen, dtype=torch.float64)
     src = torch.rand(num, 3, generator=gen, dtype=torch.float64) * 2 - 1  # a 2 m cube
     tgt = src @ rot.T + trans + noise * torch.randn(num, 3, generator=gen, dtype=torch.float64)

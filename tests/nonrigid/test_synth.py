@@ -14,6 +14,7 @@ import pytest
 
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
+from nonrigid.ops import axis_angle_to_matrix
 from nonrigid.synth import PRESETS, SynthConfig, generate, get_preset
 from nonrigid.synth import deform as D
 from nonrigid.synth import render as R
@@ -168,16 +169,6 @@ def test_articulated_poses_of_every_creature_kind_stay_clean(kind):
         assert np.abs(moved - shape.vertices).max() > 0.01  # it moved
 
 
-def test_rotvec_matches_scipy_and_is_exact_at_zero():
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(0)
-    vecs = np.concatenate([rng.normal(size=(20, 3)), np.zeros((1, 3)), 1e-9 * rng.normal(size=(2, 3)),
-                           np.array([[np.pi, 0, 0], [0, 2 * np.pi, 0]])])
-    assert np.allclose(D.rotvec_to_matrix(vecs), Rotation.from_rotvec(vecs).as_matrix(), atol=1e-12)
-    assert np.array_equal(D.rotvec_to_matrix(np.zeros(3)), np.eye(3))
-
-
 def test_bend_twist_closed_forms():
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(200, 3))
@@ -205,7 +196,7 @@ def test_lbs_and_embedded_graph_closed_forms(quadruped):
     assert np.allclose(D.linear_blend_skinning(pts, w, D.forward_kinematics(sk, identity)), pts)
     # one-hot weights on a bone whose parent chain is identity: a rigid turn about its head
     b = next(i for i in range(sk.num_bones) if sk.parents[i] == 0)
-    rot = D.rotvec_to_matrix(np.array([0.0, 0.3, 0.0]))
+    rot = axis_angle_to_matrix(np.array([0.0, 0.3, 0.0]))
     rots = identity.copy()
     rots[b] = rot
     one_hot = np.zeros_like(w)
@@ -214,7 +205,7 @@ def test_lbs_and_embedded_graph_closed_forms(quadruped):
     assert np.allclose(moved, (pts - sk.heads[b]) @ rot.T + sk.heads[b])
     # a child inherits its parent's turn: FK of child = parent transform composed with its own
     child = next(i for i in range(sk.num_bones) if sk.parents[i] == b)
-    rots[child] = D.rotvec_to_matrix(np.array([0.0, 0.0, 0.2]))
+    rots[child] = axis_angle_to_matrix(np.array([0.0, 0.0, 0.2]))
     fk = D.forward_kinematics(sk, rots)
     local = np.eye(4)
     local[:3, :3] = rots[child]
