@@ -44,10 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nonrigid", description="Non-rigid point cloud and mesh registration.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="command")
 
-    p = sub.add_parser("run", parents=[common], help="register one pair")
+    p = sub.add_parser("run", parents=[common], help="register one pair",
+                       description="Register one pair. A 4DMatch --pair is named <its folder>/<its file> and "
+                                   "seeded as eval seeds it (pair_run_seed of that name and --seed), so its "
+                                   "metrics equal the pair's row of eval's results.jsonl; --source/--target "
+                                   "run with --seed as given. report.json records the seed used.")
     p.add_argument("--source", help="source mesh or cloud (.ply .obj .off .stl .pcd .xyz .npy .txt)")
     p.add_argument("--target", help="target mesh or cloud")
-    p.add_argument("--pair", help="a 4DMatch .npz pair instead of --source/--target")
+    p.add_argument("--pair", help="a 4DMatch .npz pair instead of --source/--target (seeded as eval seeds it)")
     p.add_argument("--out-mesh", default=None, help="name of the warped mesh file: .ply (default), .obj, .glb")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.set_defaults(func=cmd_run)
@@ -154,7 +158,14 @@ def _format_metrics(metrics: dict | None) -> str:
 
 
 def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None, preview=True) -> dict:
-    from .pipeline import Pipeline, ensure_writable_dir, export_result
+    """One registration into ``out``.
+
+    Seeds: a 4DMatch ``pair`` is loaded and seeded exactly as ``eval`` does it (named
+    ``pipeline.pair_key(pair)``, run seed ``pair_run_seed(name, seed)``), so ``run --pair X`` reproduces
+    X's row of ``eval``; ``source``/``target`` files run with the config seed as given. report.json
+    records the seed used (``seed``) and how it was derived (``seed_derivation``).
+    """
+    from .pipeline import Pipeline, ensure_writable_dir, export_result, pair_run_seed
 
     from .runfolder import staged_run_folder
 
@@ -162,12 +173,18 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
     with staged_run_folder(out) as stage:  # locked; --out is replaced whole, or left as it was
         pipeline = Pipeline(config)
         loaded = pipeline.load(source, target, pair)
-        result = pipeline.run(loaded)
+        if pair is not None:  # as eval seeds it
+            seed = pair_run_seed(loaded.name, config["seed"])
+            derivation = {"rule": "pair_run_seed(pair_key, seed)", "pair_key": loaded.name, "seed": config["seed"]}
+        else:
+            seed = config["seed"]
+            derivation = {"rule": "seed", "seed": config["seed"]}
+        result = pipeline.run(loaded, seed=seed)
         if args.__dict__.get("out_mesh"):
             config.setdefault("export", {})["mesh_name"] = args.out_mesh
         if not preview:
             config.setdefault("export", {})["preview"] = False
-        export_result(result, stage, config)
+        export_result(result, stage, config, extra_report={"seed_derivation": derivation})
     return {"result": result, "pair": loaded}
 
 
@@ -208,7 +225,11 @@ def cmd_eval(args) -> int:
     summary = run_eval(args.data, config, out, manifest=args.manifest, retry_failed=args.retry_failed,
                        progress=not args.quiet, limit=args.limit)
     ok = summary["pairs"] - summary["failed"]
-    _print(args, f"eval: {ok}/{summary['pairs']} pairs ok; {_format_metrics(summary)}; "
+    failures = ""
+    if summary["failed"]:  # the headline counts them: say how
+        failures = (f" ({summary['failed_as_identity']} failed scored as identity, "
+                    f"{summary['failed_unscorable']} unscorable left out)")
+    _print(args, f"eval: {ok}/{summary['pairs']} pairs ok{failures}; {_format_metrics(summary)}; "
                  f"{summary['seconds_per_pair'] or 0:.2f} s/pair; wrote {out}/summary.json")
     return 0 if ok > 0 else 1
 

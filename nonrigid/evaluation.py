@@ -3,8 +3,14 @@
 ``results.jsonl`` gets one row per pair, appended (and flushed to disk) as each pair finishes; a
 rerun skips the pairs already there, so a killed evaluation finishes the rest without repeating
 or losing rows. A pair that fails becomes an ``"status": "error"`` row and the run goes on.
-``summary.json`` (the DESIGN.md contract) averages the successful rows: one value per pair, then
-the mean over pairs.
+
+``summary.json`` (the DESIGN.md contract) holds means over pairs (one value per pair, then the mean,
+:func:`nonrigid.metrics.mean_over_pairs`). A benchmark must not improve by crashing, so the headline
+EPE / AccS / AccR / Outlier (and their ``vis`` / ``occ``) score a failed pair as the identity
+deformation (zero flow): its error row carries ``identity_metrics``, computed from the pair's ground
+truth when it failed. A pair with no ground truth to score (its file cannot be read, or it has none)
+cannot be scored at all: it is counted in ``failed_unscorable`` and named in ``unscorable_pairs``,
+and left out of the means. ``successful_only`` keeps the means over the successful pairs alone.
 """
 
 from __future__ import annotations
@@ -16,15 +22,14 @@ import traceback
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
-
 from .errors import InputError, NumericalError
 from .fourdmatch import find_pairs, manifest_hash, read_manifest, select_by_manifest
 from .fsutil import folder_lock, write_json
-from .io import load_4dmatch_npz
-from .pipeline import Pipeline, ensure_writable_dir, pair_run_seed
+from .metrics import mean_over_pairs
+from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
-__all__ = ["read_results", "append_result", "summarize", "run_eval", "METRIC_KEYS"]
+__all__ = ["read_results", "append_result", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
+           "HEADLINE_RULE"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
 
@@ -58,31 +63,98 @@ def append_result(path: Path, row: dict) -> None:
         os.fsync(fh.fileno())
 
 
-def _mean(values: list) -> Optional[float]:
-    vals = [float(v) for v in values if v is not None]
-    return float(np.mean(vals)) if vals else None
+HEADLINE_RULE = ("mean over pairs; a failed pair counts as the identity deformation (zero flow); pairs without "
+                 "ground truth are left out and counted in failed_unscorable")
+
+
+def _mean(values) -> Optional[float]:
+    return mean_over_pairs(values)[0]
+
+
+def _flow_means(scored: list[dict]) -> dict:
+    """EPE / AccS / AccR / Outlier and their ``vis`` / ``occ`` subsets, each a mean over ``scored`` (one dict
+    of flow metrics per pair). ``<key>_skipped`` is added where some pair had no value (None or NaN); a
+    subset records how many pairs had it (``pairs``) and how many did not (``skipped``)."""
+    out: dict = {}
+    for key in METRIC_KEYS:
+        out[key], skipped = mean_over_pairs([r.get(key) for r in scored])
+        if skipped:
+            out[f"{key}_skipped"] = skipped
+    for subset in ("vis", "occ"):
+        present = [r[subset] for r in scored if r.get(subset)]
+        out[subset] = {key: _mean([p.get(key) for p in present]) for key in METRIC_KEYS}
+        out[subset]["pairs"] = len(present)
+        out[subset]["skipped"] = len(scored) - len(present)
+    return out
 
 
 def summarize(rows: list[dict], matcher: str, backend: str, config: dict, extra: dict | None = None) -> dict:
-    """The summary.json contract: metrics averaged over pairs (EPE metres, others percent)."""
+    """The summary.json contract: metrics averaged over pairs (EPE metres, others percent).
+
+    Headline EPE / AccS / AccR / Outlier (and ``vis`` / ``occ``): every successful pair, plus every
+    failed pair scored as the identity deformation (its row's ``identity_metrics``); failed pairs
+    without them (no ground truth) are left out, counted in ``failed_unscorable`` and listed in
+    ``unscorable_pairs``. ``headline_pairs`` is how many pairs the headline averages. Beside it:
+    ``successful_only`` (the same means over the successful pairs alone, the headline's meaning
+    before failures were counted), ``failed_as_identity`` and ``chamfer_fallbacks`` (successful
+    pairs whose NDP back-end fell back to chamfer-only). IR / NFMR and ``seconds_per_pair`` describe
+    the pairs that ran to the end, so they are means over the successful pairs.
+    """
     ok = [r for r in rows if r.get("status") == "ok"]
-    summary: dict = {"pairs": len(rows), "failed": len(rows) - len(ok)}
-    for key in METRIC_KEYS:
-        summary[key] = _mean([r.get(key) for r in ok])
-    for subset in ("vis", "occ"):
-        present = [r[subset] for r in ok if r.get(subset)]
-        summary[subset] = {key: _mean([p.get(key) for p in present]) for key in METRIC_KEYS}
-        summary[subset]["pairs"] = len(present)
-        summary[subset]["skipped"] = len(ok) - len(present)
+    failed = [r for r in rows if r.get("status") != "ok"]
+    as_identity = [r["identity_metrics"] for r in failed if r.get("identity_metrics")]
+    unscorable = [r.get("pair") for r in failed if not r.get("identity_metrics")]
+    summary: dict = {"pairs": len(rows), "failed": len(failed)}
+    summary.update(_flow_means(ok + as_identity))
     summary["IR"] = _mean([r.get("IR") for r in ok])
     summary["NFMR"] = _mean([r.get("NFMR") for r in ok])
     summary["seconds_per_pair"] = _mean([r.get("seconds") for r in ok])
     summary["matcher"] = matcher
     summary["backend"] = backend
     summary["config"] = config
+    summary["headline_rule"] = HEADLINE_RULE
+    summary["headline_pairs"] = len(ok) + len(as_identity)
+    summary["failed_as_identity"] = len(as_identity)
+    summary["failed_unscorable"] = len(unscorable)
+    summary["unscorable_pairs"] = unscorable
+    summary["chamfer_fallbacks"] = sum(1 for r in ok if r.get("fallback"))
+    summary["successful_only"] = {"pairs": len(ok), **_flow_means(ok)}
     if extra:
         summary.update(extra)
     return summary
+
+
+def identity_metrics(pair, eval_cfg=None) -> Optional[dict]:
+    """What the identity deformation (zero flow) scores on ``pair``: EPE / AccS / AccR / Outlier and
+    ``vis`` / ``occ``, through the same :func:`~nonrigid.pipeline.evaluate` as a successful pair.
+    None when the pair has no ground truth (nothing to score)."""
+    import torch
+
+    if not pair.has_gt:
+        return None
+    metrics = evaluate(pair, torch.zeros_like(pair.src), None, eval_cfg)
+    return {key: metrics[key] for key in (*METRIC_KEYS, "vis", "occ")}
+
+
+def _identity_metrics_or_none(pair, eval_cfg) -> Optional[dict]:
+    """:func:`identity_metrics`, or None when even that fails (a pair with non-finite ground truth):
+    the pair is then counted unscorable, not scored with something made up."""
+    if pair is None:
+        return None
+    try:
+        return identity_metrics(pair, eval_cfg)
+    except Exception:  # noqa: BLE001 - whatever broke, the pair stays in failed_unscorable
+        return None
+
+
+def _identity_from_file(pipeline: Pipeline, path: Path) -> Optional[dict]:
+    """The identity metrics of a pair reloaded from its file (as the eval loop loads it); None when it cannot
+    be loaded or scored."""
+    try:
+        pair = pipeline.load(pair=path)
+    except Exception:  # noqa: BLE001 - an unreadable file has no ground truth: unscorable
+        return None
+    return _identity_metrics_or_none(pair, pipeline.eval_cfg)
 
 
 def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str | None = None,
@@ -124,11 +196,15 @@ def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry
     for ref in bar:
         t0 = time.perf_counter()
         row: dict = {"pair": ref.name}
+        pair = None
         try:
-            pair = load_4dmatch_npz(ref.path, max_points=pipeline.io_cfg.max_points, seed=config["seed"], name=ref.name)
+            # Named by pair_key (not ref.name, which depends on the --data folder): `run --pair` loads and
+            # seeds the pair the same way, so it reproduces this row.
+            pair = pipeline.load(pair=ref.path)
             if not pair.has_gt:
                 raise InputError(ref.path, "has no ground-truth flow (has_gt_flow is false): nothing to evaluate")
-            result = pipeline.run(pair, seed=pair_run_seed(ref.name, config["seed"]))
+            row["seed"] = pair_run_seed(pair.name, config["seed"])
+            result = pipeline.run(pair, seed=row["seed"])
             metrics = result.metrics or {}
             row.update(status="ok", **metrics)
             row["timings"] = result.timings
@@ -143,11 +219,17 @@ def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry
         except Exception as exc:  # record and go on: one bad pair must not stop a benchmark
             row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                        traceback=traceback.format_exc(limit=3))
+        if row["status"] != "ok":  # scored as the identity in the summary's headline (None: unscorable)
+            row["identity_metrics"] = _identity_metrics_or_none(pair, pipeline.eval_cfg)
         row["wall_s"] = time.perf_counter() - t0
         append_result(results_path, row)
         if row["status"] == "ok" and row.get("EPE") is not None:
             bar.set_postfix(EPE=f"{row['EPE']:.4f}")
     rows = [r for r in read_results(results_path) if r["pair"] in wanted]
+    by_name = {r.name: r.path for r in refs}
+    for row in rows:  # error rows written before identity_metrics existed: score them from the file now
+        if row.get("status") != "ok" and "identity_metrics" not in row:
+            row["identity_metrics"] = _identity_from_file(pipeline, by_name[row["pair"]])
     summary = summarize(rows, config["matcher"]["name"], config["backend"]["name"], config, extra)
     write_json(out_dir / "summary.json", summary)
     return summary

@@ -8,13 +8,14 @@ Every function returns plain Python floats (or dicts of them), ready for JSON.
   :func:`nfmr`.
 - Rigid benchmarks (3DMatch, Predator protocol): :func:`inlier_ratio_rigid`,
   :func:`feature_match_recall`, :func:`rmse_criterion`, :func:`registration_recall`.
-- Reports: :func:`chamfer_l1`, :func:`aggregate` (mean over pairs).
+- Reports: :func:`chamfer_l1`, :func:`mean_over_pairs` (the one mean over pairs: ``eval``'s summary.json
+  and :func:`aggregate` both use it).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Optional
 
 import numpy as np
@@ -35,6 +36,7 @@ __all__ = [
     "rmse_criterion",
     "registration_recall",
     "chamfer_l1",
+    "mean_over_pairs",
     "aggregate",
 ]
 
@@ -338,13 +340,41 @@ def _is_missing(v: Any) -> bool:
     return v is None or (_is_number(v) and math.isnan(float(v)))
 
 
+def mean_over_pairs(values: Iterable[Any]) -> tuple[Optional[float], int]:
+    """The mean over pairs of one per-pair value, and how many pairs it skipped.
+
+    The single rule every mean over pairs follows (``eval``'s summary.json and :func:`aggregate`):
+    None and NaN mean "no value for this pair" (an empty subset, a metric that does not apply) and
+    are skipped and counted, never averaged in; the others are averaged. Booleans count as 0 / 1.
+
+    values: one entry per pair: Python, numpy or 0-d torch numbers, or None.
+
+    Returns:
+        (mean as a float, or None when no pair has a value; number of pairs skipped).
+
+    Raises:
+        TypeError: an entry is neither a number nor None.
+    """
+    present: list[float] = []
+    skipped = 0
+    for value in values:
+        if _is_missing(value):
+            skipped += 1
+        elif _is_number(value):
+            present.append(float(value))
+        else:
+            raise TypeError(f"mean_over_pairs expects numbers or None per pair, got {type(value).__name__}")
+    return (float(np.mean(present)) if present else None), skipped
+
+
 def aggregate(rows: Sequence[Mapping]) -> dict:
     """Mean over pairs of every numeric key, recursing into nested dicts (subsets).
 
     A key whose value is None, NaN or absent in some rows is averaged over the other rows, and
     ``"<key>_skipped"`` records how many rows were left out (e.g. ``"occ_skipped"`` for pairs with
     an empty occluded subset). A key that is missing everywhere comes out as None. Keys whose values
-    are not numbers or dicts (names, lists) are dropped. Booleans average to a fraction.
+    are not numbers or dicts (names, lists) are dropped. Booleans average to a fraction. The mean is
+    :func:`mean_over_pairs`, the same one ``eval``'s summary.json uses.
 
     rows: per-pair dicts such as ``{"full": {...}, "vis": {...}, "occ": None, "IR": 81.2}``.
     """
@@ -363,7 +393,7 @@ def aggregate(rows: Sequence[Mapping]) -> dict:
         elif all(isinstance(v, Mapping) for v in present):
             out[key] = aggregate(present)
         elif all(_is_number(v) for v in present):
-            out[key] = float(np.mean([float(v) for v in present]))
+            out[key], skipped = mean_over_pairs(values)
         else:
             continue
         if skipped:

@@ -36,7 +36,7 @@ from . import __version__
 from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
 from .errors import InputError, NumericalError, collect_warnings
 from .fsutil import write_json
-from .io import load_pair, pair_seed
+from .io import load_4dmatch_npz, load_pair, pair_seed
 from .registry import build_backend, build_matcher, build_pruner
 from .types import Correspondences, PointCloudPair, RegistrationResult
 
@@ -52,6 +52,8 @@ __all__ = [
     "export_result",
     "ensure_writable_dir",
     "environment_versions",
+    "pair_key",
+    "pair_run_seed",
 ]
 
 DEFAULT_CONFIG: dict = {
@@ -175,6 +177,14 @@ class Pipeline:
         build_backend(self.backend_name, _plugin_options(config["backend"]), device=self.device, seed=config["seed"])
 
     def load(self, source=None, target=None, pair=None) -> PointCloudPair:
+        """The pair of ``run`` (``source``/``target`` files or a 4DMatch ``pair`` .npz) and of ``eval``.
+
+        A 4DMatch pair is named :func:`pair_key` of its path, so its point subsample (and the seeds the
+        stages derive from ``pair.name``) are the same whichever command or data folder loads it.
+        """
+        if pair is not None and source is None and target is None and Path(pair).suffix.lower() == ".npz":
+            return load_4dmatch_npz(pair, max_points=self.io_cfg.max_points, seed=self.config["seed"],
+                                    name=pair_key(pair))
         return load_pair(source, target, pair, max_points=self.io_cfg.max_points, seed=self.config["seed"],
                          gt=self.io_cfg.gt)
 
@@ -225,6 +235,8 @@ class Pipeline:
         pair = pair.to(self.device)
         timings = dict(timings or {})
         diagnostics: dict = {"seed": seed}
+        info = getattr(self.matcher, "info", None)  # optional plugin method: weights, settings
+        diagnostics["matcher"] = {"name": self.matcher_name, **(info() if callable(info) else {})}
         uses_matches = corr is not None
         if corr is None:
             corr = Correspondences.empty(pair.src, matcher=self.matcher_name)
@@ -415,6 +427,19 @@ def _cpu_corr(corr: Correspondences) -> Correspondences:
                            corr.confidence.cpu(), dict(corr.meta))
 
 
+def pair_key(path: str | os.PathLike) -> str:
+    """The name a 4DMatch pair file goes by wherever it is run: ``<its folder>/<its file name>``.
+
+    4DMatch keeps pairs as ``<benchmark>/<sequence>/cam1_XXXX_cam2_YYYY.npz``, so this is the usual
+    ``<seq>/<pair>.npz``, whatever folder ``eval --data`` was given (``eval`` names its rows relative to
+    that folder; this key is what seeds the pair). Symbolic links are not followed.
+    """
+    path = Path(os.path.abspath(os.fspath(path)))
+    return f"{path.parent.name}/{path.name}" if path.parent.name else path.name
+
+
 def pair_run_seed(name: str, seed: int) -> int:
-    """The seed used for one pair inside ``eval``: derived from its name, independent of order."""
+    """The seed of one 4DMatch pair's run, in ``eval`` and in ``run --pair`` alike: derived from the
+    config ``seed`` and the pair's name (:func:`pair_key`, as :meth:`Pipeline.load` names it), so it
+    does not depend on the order of the pairs nor on the command that runs it."""
     return pair_seed(name, seed) % (2**31)

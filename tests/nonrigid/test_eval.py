@@ -109,3 +109,132 @@ def test_eval_killed_at_a_random_moment_and_resumed_equals_an_uninterrupted_run(
     assert _comparable(resumed) == _comparable(straight)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pairs"] == 12 and summary["EPE"] == json.loads((tmp_path / "straight" / "summary.json").read_text())["EPE"]
+
+
+# --------------------------------------------------------------------- failures count in the headline
+
+
+def _identity_of_file(path) -> dict:
+    """What zero flow scores on a 4DMatch file, from its arrays alone (independent of nonrigid's metrics)."""
+    import numpy as np
+
+    with np.load(path) as d:
+        src = d["s_pc"].astype(np.float64)
+        gt = (src + d["s2t_flow"]) @ d["rot"].T + d["trans"].reshape(3) - src
+    err = np.linalg.norm(gt, axis=1)  # zero flow: e = ‖f_gt‖, rel = 1
+    return {"EPE": err.mean(), "AccS": 100.0 * np.mean(err < 0.025), "AccR": 100.0 * np.mean(err < 0.05),
+            "Outlier": 100.0 * np.mean(err > 0)}
+
+
+def _fail_pair(monkeypatch, name: str) -> None:
+    from nonrigid.pipeline import Pipeline
+
+    original = Pipeline.run
+
+    def run(self, pair, seed=None):
+        if pair.name == name:
+            raise RuntimeError("injected failure")
+        return original(self, pair, seed=seed)
+
+    monkeypatch.setattr(Pipeline, "run", run)
+
+
+def test_a_failed_pair_is_scored_as_the_identity_in_the_headline(tmp_path, monkeypatch):
+    import numpy as np
+
+    root = tmp_path / "4DMatch"
+    for k in range(3):
+        make_pair_npz(root / "seq" / f"cam1_000{k}_cam2_001{k}.npz", n=200, seed=k, amplitude=0.02 + 0.02 * k)
+    failing = "seq/cam1_0001_cam2_0011.npz"
+    _fail_pair(monkeypatch, failing)
+    out = tmp_path / "out"
+    summary = run_eval(str(root), resolve_config(matcher="gt", backend="rigid"), out, progress=False)
+    rows = {r["pair"]: r for r in read_results(out / "results.jsonl")}
+    assert rows[failing]["status"] == "error" and "injected failure" in rows[failing]["error"]
+    ok = [r for r in rows.values() if r["status"] == "ok"]
+    assert len(ok) == 2
+    identity = _identity_of_file(root / failing)
+    for key in ("EPE", "AccS", "AccR", "Outlier"):
+        expected = (sum(r[key] for r in ok) + identity[key]) / 3
+        assert summary[key] == pytest.approx(expected, rel=1e-5, abs=1e-9), key
+    for key in ("EPE", "AccS", "AccR", "Outlier"):
+        assert summary["successful_only"][key] == pytest.approx(np.mean([r[key] for r in ok])), key
+    assert summary["EPE"] > summary["successful_only"]["EPE"]  # crashing does not pay
+    assert rows[failing]["identity_metrics"]["EPE"] == pytest.approx(identity["EPE"], rel=1e-5)
+    assert summary["failed"] == 1 and summary["failed_as_identity"] == 1 and summary["failed_unscorable"] == 0
+    assert summary["headline_pairs"] == 3 and summary["successful_only"]["pairs"] == 2
+    assert summary["vis"]["pairs"] == 3 and summary["chamfer_fallbacks"] == 0
+    assert summary["IR"] == pytest.approx(np.mean([r["IR"] for r in ok]))  # matcher metrics: ran pairs only
+    assert json.loads((out / "summary.json").read_text())["EPE"] == summary["EPE"]
+
+    # An error row of an older version (no identity_metrics) is scored from its file at summary time.
+    lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    for row in lines:
+        row.pop("identity_metrics", None)
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    again = run_eval(str(root), resolve_config(matcher="gt", backend="rigid"), out, progress=False)
+    assert again["EPE"] == pytest.approx(summary["EPE"]) and again["failed_as_identity"] == 1
+
+
+def test_an_unreadable_pair_is_counted_unscorable_not_dropped_silently(folder, tmp_path):
+    broken = "cat/cam1_0009_cam2_0019.npz"
+    (folder / broken).write_bytes(b"broken")
+    summary = run_eval(str(folder), resolve_config(backend="identity"), tmp_path / "o", progress=False)
+    assert summary["failed"] == 1 and summary["failed_unscorable"] == 1 and summary["failed_as_identity"] == 0
+    assert summary["unscorable_pairs"] == [broken] and summary["headline_pairs"] == 4
+    # identity back-end: every scored pair is the identity, so the headline equals the successful-only mean
+    assert summary["EPE"] == summary["successful_only"]["EPE"]
+
+
+def test_summary_counts_chamfer_fallbacks_and_skips_nan_like_aggregate():
+    from nonrigid.evaluation import summarize
+    from nonrigid.metrics import aggregate
+
+    nan = float("nan")
+    rows = [
+        {"pair": "a", "status": "ok", "EPE": 0.1, "AccS": 50.0, "AccR": 60.0, "Outlier": 10.0, "fallback": None,
+         "vis": {"EPE": 0.1}, "occ": {"EPE": nan}},
+        {"pair": "b", "status": "ok", "EPE": nan, "AccS": 70.0, "AccR": 80.0, "Outlier": 30.0,
+         "fallback": "chamfer: 0 usable correspondence(s) < min_trusted_landmarks=3", "vis": None, "occ": None},
+        {"pair": "c", "status": "ok", "EPE": 0.3, "AccS": None, "AccR": 70.0, "Outlier": 20.0,
+         "vis": {"EPE": 0.3}, "occ": {"EPE": 0.5}},
+        {"pair": "d", "status": "error", "error": "x", "identity_metrics": None},
+    ]
+    summary = summarize(rows, "gt", "ndp", {})
+    agg = aggregate([{k: r.get(k) for k in ("EPE", "AccS", "occ")} for r in rows[:3]])
+    assert summary["EPE"] == pytest.approx(0.2) == agg["EPE"]  # NaN skipped, not averaged into NaN
+    assert summary["EPE_skipped"] == agg["EPE_skipped"] == 1
+    assert summary["AccS"] == pytest.approx(60.0) == agg["AccS"] and summary["AccS_skipped"] == 1
+    assert summary["occ"]["EPE"] == pytest.approx(0.5) == agg["occ"]["EPE"]
+    assert summary["chamfer_fallbacks"] == 1
+    assert summary["failed"] == 1 and summary["failed_unscorable"] == 1 and summary["unscorable_pairs"] == ["d"]
+    json.dumps(summary, allow_nan=False)  # valid JSON: no NaN reached the summary
+
+
+# ------------------------------------------------------------------ run --pair reproduces eval's row
+
+
+@pytest.mark.parametrize("root", ["data", "data/seq"])
+def test_run_pair_reproduces_its_row_of_eval(tmp_path, root):
+    """`run --pair X` loads and seeds X as `eval` does, whichever folder eval was given."""
+    from nonrigid.cli import main
+    from nonrigid.pipeline import pair_run_seed
+
+    path = make_pair_npz(tmp_path / "data" / "seq" / "cam1_0000_cam2_0010.npz", n=300, seed=4)
+    # Every seeded step is on: the 250-point cap's subsample, the oracle's 60-match subset, the pruner's
+    # null draws and the NDP fit.
+    flags = ["--matcher", "gt", "--backend", "ndp", "--set", "io.max_points=250", "--set", "matcher.max_matches=60",
+             "--set", "backend.levels=2", "--set", "backend.max_iters=5", "--seed", "3", "--quiet"]
+    assert main(["eval", "--data", str(tmp_path / root), "--out", str(tmp_path / "eval"), *flags]) == 0
+    (row,) = read_results(tmp_path / "eval" / "results.jsonl")
+    assert row["status"] == "ok", row
+    assert main(["run", "--pair", str(path), "--out", str(tmp_path / "run"), "--no-preview", *flags]) == 0
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    for key in ("EPE", "AccS", "AccR", "Outlier", "IR", "NFMR"):
+        assert metrics[key] == pytest.approx(row[key], abs=1e-6), key
+    for subset in ("vis", "occ"):
+        for key in ("EPE", "AccS", "AccR", "Outlier"):
+            assert metrics[subset][key] == pytest.approx(row[subset][key], abs=1e-6), (subset, key)
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["seed"] == row["seed"] == pair_run_seed("seq/cam1_0000_cam2_0010.npz", 3)
+    assert report["seed_derivation"]["pair_key"] == "seq/cam1_0000_cam2_0010.npz"

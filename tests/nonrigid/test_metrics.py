@@ -18,6 +18,7 @@ from nonrigid.metrics import (
     flow_metrics,
     inlier_ratio,
     inlier_ratio_rigid,
+    mean_over_pairs,
     nfmr,
     registration_metrics,
     registration_recall,
@@ -202,6 +203,23 @@ def test_aggregate_means_nested_subsets_and_counts_skips():
     assert aggregate([{"occ": None}, {"occ": None}]) == {"occ": None, "occ_skipped": 2}
     assert aggregate([{"x": float("nan")}, {"x": 2.0}]) == {"x": 2.0, "x_skipped": 1}
     assert aggregate([]) == {}
+
+
+def test_one_mean_over_pairs_serves_aggregate_and_the_eval_summary():
+    """None and NaN are skipped and counted the same way by both callers (summary.json used to turn NaN into NaN)."""
+    from nonrigid.evaluation import summarize
+
+    values = [1.0, None, float("nan"), np.float32(3.0), torch.tensor(5.0)]
+    assert mean_over_pairs(values) == (approx(3.0), 2)
+    assert mean_over_pairs([True, False]) == (0.5, 0)
+    assert mean_over_pairs([None, float("nan")]) == (None, 2) and mean_over_pairs([]) == (None, 0)
+    with pytest.raises(TypeError, match="numbers or None"):
+        mean_over_pairs([1.0, "a"])
+    assert aggregate([{"EPE": v} for v in values]) == {"EPE": approx(3.0), "EPE_skipped": 2}
+    rows = [{"pair": str(k), "status": "ok", "EPE": v, "IR": v} for k, v in enumerate(values)]
+    summary = summarize(rows, "gt", "ndp", {})
+    assert summary["EPE"] == approx(3.0) and summary["EPE_skipped"] == 2
+    assert summary["IR"] == approx(3.0)
 
 
 def test_metrics_on_exact_registration_are_perfect():
