@@ -124,12 +124,71 @@ def _copy_all(dst: list[torch.Tensor], src: list[torch.Tensor]) -> None:
                 d.copy_(s)
 
 
+def _clouds(src: torch.Tensor, tgt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``src`` and ``tgt`` checked (see :func:`_check_cloud`); ``src`` as floats (the default dtype when it holds
+    integers), ``tgt`` on src's device and dtype."""
+    _check_cloud("src", src)
+    _check_cloud("tgt", tgt)
+    if not src.is_floating_point():
+        src = src.to(torch.get_default_dtype())
+    return src, tgt.to(device=src.device, dtype=src.dtype)
+
+
 def _check_cloud(label: str, pts: torch.Tensor) -> None:
     if not isinstance(pts, torch.Tensor) or pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
         shape = tuple(pts.shape) if isinstance(pts, torch.Tensor) else type(pts).__name__
         raise ValueError(f"{label} must be (N, 3) with N >= 1, got {shape}")
     if not bool(torch.isfinite(pts).all()):
         raise ValueError(f"{label} contains non-finite coordinates")
+
+
+@dataclass
+class _Inputs:
+    """What the levels of one solve work on, centred by the clouds' means and moved by every finished level.
+
+    Fields:
+        use_landmarks, use_chamfer: which terms the loss has.
+        src_l, tgt_l: (K, 3) source landmarks (in the previous levels' output space) and their target
+            positions, or None without the landmark term; w: (K,) their weights, or None.
+        src_s: (S, 3) chamfer source sample (previous levels' output space) or None; target: the fixed
+            chamfer target sample, or None.
+        trunc_sq, w_cd: chamfer truncation and weight of the mixed loss (None and 1.0 otherwise).
+    """
+
+    use_landmarks: bool
+    use_chamfer: bool
+    src_l: Optional[torch.Tensor]
+    tgt_l: Optional[torch.Tensor]
+    w: Optional[torch.Tensor]
+    src_s: Optional[torch.Tensor]
+    target: Optional[ChamferTarget]
+    trunc_sq: Optional[float]
+    w_cd: float
+
+    @property
+    def num_landmarks(self) -> int:
+        return 0 if self.src_l is None else int(self.src_l.shape[0])
+
+    def stacked(self) -> torch.Tensor:
+        """(K + S, 3): the landmarks, then the chamfer sample (one encoding and one forward for both)."""
+        parts = [t for t in (self.src_l, self.src_s) if t is not None]
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
+
+    def advance(self, moved: torch.Tensor) -> None:
+        """Replace the moving points by ``moved`` (detached, stacked as :meth:`stacked`) after a level."""
+        k = self.num_landmarks
+        if self.src_l is not None:
+            self.src_l = moved[:k]
+        if self.src_s is not None:
+            self.src_s = moved[k:]
+
+
+@dataclass
+class _LevelOutcome:
+    """One level's loss at every evaluation (before its step) and why the level stopped."""
+
+    history: list[float]
+    reason: str
 
 
 class NDPOptimizer:
@@ -158,113 +217,31 @@ class NDPOptimizer:
         """
         cfg = self.cfg
         t_start = time.perf_counter()
-        _check_cloud("src", src)
-        _check_cloud("tgt", tgt)
-        if not src.is_floating_point():
-            src = src.to(torch.get_default_dtype())
-        device, dtype = src.device, src.dtype
-        tgt = tgt.to(device=device, dtype=dtype)
-
-        src_l, tgt_l, w = self._landmarks(src_landmarks, tgt_landmarks, weights, device, dtype)
+        src, tgt = _clouds(src, tgt)
+        src_l, tgt_l, w = self._landmarks(src_landmarks, tgt_landmarks, weights, src.device, src.dtype)
         num_landmarks = 0 if src_l is None else int(src_l.shape[0])
-        diagnostics: dict = {"fallback": None}
-
-        mode = resolve_loss_mode(cfg.loss, num_landmarks, cfg.w_cd)
-        if mode in ("landmark", "mixed"):
-            usable = num_landmarks if w is None else int((w > 0).sum())
-            if usable < cfg.min_landmarks:
-                warnings.warn(f"NDP: {usable} usable landmark(s) < min_landmarks={cfg.min_landmarks}; "
-                              f"falling back from the {mode} loss to chamfer", RuntimeWarning, stacklevel=2)
-                diagnostics["fallback"] = "chamfer"
-                mode = "chamfer"
+        mode, fallback = self._loss_mode(num_landmarks, w)
         use_landmarks = mode in ("landmark", "mixed")
-        use_chamfer = mode in ("chamfer", "mixed")
-        if not use_landmarks:
-            src_l = tgt_l = w = None
-        diagnostics.update(loss_mode=mode, num_landmarks=num_landmarks if use_landmarks else 0,
-                           landmarks_given=num_landmarks)
+        diagnostics: dict = {"fallback": fallback, "loss_mode": mode,
+                             "num_landmarks": num_landmarks if use_landmarks else 0, "landmarks_given": num_landmarks}
 
-        # sampling and initialisation from one seeded CPU generator: identical on every device
-        gen = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
-        src_mean, tgt_mean = src.mean(0), tgt.mean(0)
-        s_idx = torch.randperm(src.shape[0], generator=gen)[: cfg.samples].to(device)
-        t_idx = torch.randperm(tgt.shape[0], generator=gen)[: cfg.samples].to(device)
-        pyramid = NeuralDeformationPyramid(cfg)
-        pyramid.reset_parameters(gen)
-        pyramid = pyramid.to(device=device, dtype=dtype)
-        pyramid.src_mean.copy_(src_mean)
-        pyramid.tgt_mean.copy_(tgt_mean)
-
-        src_s = (src[s_idx] - src_mean) if use_chamfer else None  # (S, 3) centred sample
-        target = ChamferTarget(tgt[t_idx] - tgt_mean) if use_chamfer else None
-        if use_landmarks:
-            src_l = src_l - src_mean
-            tgt_l = tgt_l - tgt_mean
-        trunc_sq = cfg.trunc_cd if mode == "mixed" else None
-        w_cd = cfg.w_cd if mode == "mixed" else 1.0
-
+        pyramid, inputs, samples = self._start(src, tgt, mode, src_l, tgt_l, w)
         loss_history: list[list[float]] = []
         stop_reasons: list[str] = []
         robust_scales: list[float] = []
         non_finite_levels: list[int] = []
         for level_idx, level in enumerate(pyramid.levels):
             pyramid.set_trainable(level_idx)
-            params = [p for p in level.parameters()]
-            optim = _adam(params, cfg.lr)
-            stopper = EarlyStopper.from_config(cfg)
-
-            # inputs of this level are fixed: concatenate and encode once
-            parts = [t for t in (src_l, src_s) if t is not None]
-            x_in = torch.cat(parts) if len(parts) > 1 else parts[0]  # (K + S, 3)
-            code = level.encode(x_in)
-            k = 0 if src_l is None else src_l.shape[0]
-            scale = self._robust_scale(src_l, tgt_l, level_idx, robust_scales) if use_landmarks else cfg.landmark_scale
+            if inputs.use_landmarks:
+                scale = self._robust_scale(inputs.src_l, inputs.tgt_l, level_idx, robust_scales)
+            else:
+                scale = cfg.landmark_scale
             robust_scales.append(scale)
-
-            history: list[float] = []
-            snapshot = [p.detach().clone() for p in params]
-            reason = STOP_MAX_ITERS
-            stepped_after_eval = False
-            for it in range(cfg.max_iters):
-                moved = level.move(x_in, code)
-                loss = None
-                if use_landmarks:
-                    loss = landmark_loss(moved[:k], tgt_l, w, cfg.landmark_loss, scale, cfg.landmark_normalize)
-                if use_chamfer:
-                    cd = target(moved[k:], trunc_sq, cfg.sqrt_eps)
-                    loss = cd if loss is None else loss + w_cd * cd
-                value = float(loss.item())
-                history.append(value)
-                for cb in callbacks:
-                    cb(level_idx, it, value)
-                stop = stopper.update(value)
-                if stop is not None:
-                    reason = stop
-                    stepped_after_eval = False
-                    break
-                _copy_all(snapshot, params)
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                optim.step()
-                stepped_after_eval = True
-
-            if reason == STOP_NON_FINITE:
-                # back to the parameters of the last finite evaluation; nothing NaN travels on
-                with torch.no_grad():
-                    _copy_all(params, snapshot)
+            outcome = self._fit_level(level_idx, level, inputs, scale, callbacks)
+            loss_history.append(outcome.history)
+            stop_reasons.append(outcome.reason)
+            if outcome.reason == STOP_NON_FINITE:
                 non_finite_levels.append(level_idx)
-                stepped_after_eval = True
-            with torch.no_grad():
-                if stepped_after_eval:  # the last evaluation predates the final step: re-evaluate
-                    moved = level.move(x_in, code)
-                moved = moved.detach()
-            if src_l is not None:
-                src_l = moved[:k]
-            if src_s is not None:
-                src_s = moved[k:]
-            loss_history.append(history)
-            stop_reasons.append(reason)
-            del optim
 
         pyramid.set_trainable(None)
         pyramid.eval()
@@ -276,19 +253,132 @@ class NDPOptimizer:
             final_loss=[h[-1] if h else None for h in loss_history],
             stop_reasons=stop_reasons,
             non_finite_levels=non_finite_levels,
-            samples=[int(s_idx.numel()), int(t_idx.numel())],
+            samples=samples,
             seconds=time.perf_counter() - t_start,
         )
-        if use_landmarks and cfg.landmark_loss != "l2":
-            diagnostics["robust_scale"] = robust_scales
-        if use_landmarks:
-            residuals = residual_norms(src_l, tgt_l)  # (K,) after the last level
-            trust_radius = cfg.trust_factor * robust_scales[-1]
-            diagnostics["landmarks_trusted"] = int((residuals < trust_radius).sum())
-            diagnostics["trust_radius"] = float(trust_radius)
-            diagnostics["landmark_residual_median"] = float(residuals.median()) if k else None
+        if inputs.use_landmarks:
+            diagnostics.update(self._landmark_diagnostics(inputs, robust_scales))
         pyramid.diagnostics = dict(diagnostics)
         return DeformationResult(pyramid, loss_history, iterations, converged, stop_reasons, diagnostics)
+
+    def _loss_mode(self, num_landmarks: int, w: Optional[torch.Tensor]) -> tuple[str, Optional[str]]:
+        """The loss mode of a solve with ``num_landmarks`` landmarks (weights ``w``) and the fallback taken, if any:
+        a landmark or mixed loss with fewer than ``min_landmarks`` usable (positive-weight) landmarks falls back to
+        chamfer, with a RuntimeWarning (attributed to the caller of :meth:`fit`)."""
+        cfg = self.cfg
+        mode = resolve_loss_mode(cfg.loss, num_landmarks, cfg.w_cd)
+        if mode not in ("landmark", "mixed"):
+            return mode, None
+        usable = num_landmarks if w is None else int((w > 0).sum())
+        if usable >= cfg.min_landmarks:
+            return mode, None
+        warnings.warn(f"NDP: {usable} usable landmark(s) < min_landmarks={cfg.min_landmarks}; "
+                      f"falling back from the {mode} loss to chamfer", RuntimeWarning, stacklevel=3)
+        return "chamfer", "chamfer"
+
+    def _start(self, src: torch.Tensor, tgt: torch.Tensor, mode: str, src_l, tgt_l, w):
+        """The initial pyramid, the centred inputs of the first level and the sample sizes [source, target].
+
+        Sampling and initialisation come from one seeded CPU generator, so they are the same on every device.
+        """
+        cfg = self.cfg
+        device, dtype = src.device, src.dtype
+        use_landmarks = mode in ("landmark", "mixed")
+        use_chamfer = mode in ("chamfer", "mixed")
+        gen = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
+        src_mean, tgt_mean = src.mean(0), tgt.mean(0)
+        s_idx = torch.randperm(src.shape[0], generator=gen)[: cfg.samples].to(device)
+        t_idx = torch.randperm(tgt.shape[0], generator=gen)[: cfg.samples].to(device)
+        pyramid = NeuralDeformationPyramid(cfg)
+        pyramid.reset_parameters(gen)
+        pyramid = pyramid.to(device=device, dtype=dtype)
+        pyramid.src_mean.copy_(src_mean)
+        pyramid.tgt_mean.copy_(tgt_mean)
+
+        if use_landmarks:
+            src_l, tgt_l = src_l - src_mean, tgt_l - tgt_mean
+        else:
+            src_l = tgt_l = w = None
+        inputs = _Inputs(
+            use_landmarks=use_landmarks, use_chamfer=use_chamfer, src_l=src_l, tgt_l=tgt_l, w=w,
+            src_s=(src[s_idx] - src_mean) if use_chamfer else None,  # (S, 3) centred sample
+            target=ChamferTarget(tgt[t_idx] - tgt_mean) if use_chamfer else None,
+            trunc_sq=cfg.trunc_cd if mode == "mixed" else None,
+            w_cd=cfg.w_cd if mode == "mixed" else 1.0,
+        )
+        return pyramid, inputs, [int(s_idx.numel()), int(t_idx.numel())]
+
+    def _loss(self, moved: torch.Tensor, inputs: _Inputs, scale: float) -> torch.Tensor:
+        """The loss of one evaluation: landmark term on ``moved[:K]``, chamfer term on ``moved[K:]``, or both."""
+        cfg = self.cfg
+        k = inputs.num_landmarks
+        loss = None
+        if inputs.use_landmarks:
+            loss = landmark_loss(moved[:k], inputs.tgt_l, inputs.w, cfg.landmark_loss, scale, cfg.landmark_normalize)
+        if inputs.use_chamfer:
+            cd = inputs.target(moved[k:], inputs.trunc_sq, cfg.sqrt_eps)
+            loss = cd if loss is None else loss + inputs.w_cd * cd
+        return loss
+
+    def _fit_level(self, level_idx: int, level, inputs: _Inputs, scale: float,
+                   callbacks: Sequence[Callback]) -> _LevelOutcome:
+        """Optimise level ``level_idx`` alone (fresh Adam) until :class:`EarlyStopper` or ``max_iters`` stops it,
+        then move ``inputs`` by it (detached).
+
+        A level stopped on a non-finite loss gets back the parameters of its last finite evaluation, so nothing
+        NaN travels on to the next level.
+        """
+        cfg = self.cfg
+        params = [p for p in level.parameters()]
+        optim = _adam(params, cfg.lr)
+        stopper = EarlyStopper.from_config(cfg)
+        x_in = inputs.stacked()  # this level's inputs are fixed: concatenate and encode once
+        code = level.encode(x_in)
+
+        history: list[float] = []
+        snapshot = [p.detach().clone() for p in params]
+        reason = STOP_MAX_ITERS
+        stepped_after_eval = False
+        for it in range(cfg.max_iters):
+            moved = level.move(x_in, code)
+            loss = self._loss(moved, inputs, scale)
+            value = float(loss.item())
+            history.append(value)
+            for cb in callbacks:
+                cb(level_idx, it, value)
+            stop = stopper.update(value)
+            if stop is not None:
+                reason = stop
+                stepped_after_eval = False
+                break
+            _copy_all(snapshot, params)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            stepped_after_eval = True
+
+        if reason == STOP_NON_FINITE:
+            _copy_all(params, snapshot)  # back to the parameters of the last finite evaluation
+            stepped_after_eval = True
+        with torch.no_grad():
+            if stepped_after_eval:  # the last evaluation predates the final step: re-evaluate
+                moved = level.move(x_in, code)
+            moved = moved.detach()
+        inputs.advance(moved)
+        return _LevelOutcome(history, reason)
+
+    def _landmark_diagnostics(self, inputs: _Inputs, robust_scales: list[float]) -> dict:
+        """Robust scales per level (robust losses only) and how many landmarks end within the trust radius."""
+        cfg = self.cfg
+        out: dict = {}
+        if cfg.landmark_loss != "l2":
+            out["robust_scale"] = robust_scales
+        residuals = residual_norms(inputs.src_l, inputs.tgt_l)  # (K,) after the last level
+        trust_radius = cfg.trust_factor * robust_scales[-1]
+        out["landmarks_trusted"] = int((residuals < trust_radius).sum())
+        out["trust_radius"] = float(trust_radius)
+        out["landmark_residual_median"] = float(residuals.median()) if inputs.num_landmarks else None
+        return out
 
     def _robust_scale(self, src_l: torch.Tensor, tgt_l: torch.Tensor, level_idx: int,
                       previous: list[float]) -> float:
