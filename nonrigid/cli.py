@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", parents=[common], help="the whole pipeline on the bundled sample pair")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
+    p.add_argument("--no-compare", action="store_true",
+                   help="skip the second run with --matcher none that the demo prints for comparison")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", parents=[common], help="performance benchmarks -> bench.json")
@@ -214,7 +216,25 @@ def cmd_demo(args) -> int:
     _print(args, f"demo: EPE {before * 1000:.1f} mm before -> {after * 1000:.1f} mm after "
                  f"({config['matcher']['name']} + {config['backend']['name']}, "
                  f"{sum(result.timings.values()):.1f} s); outputs in {out}/")
+    if config["matcher"]["name"] != "none" and not args.no_compare:
+        _print(args, _demo_comparison(config, done["pair"], after, result.diagnostics["seed"]))
     return 0
+
+
+def _demo_comparison(config: dict, pair, epe: float, seed: int) -> str:
+    """One line: the same pair and back-end with ``--matcher none`` (chamfer only), so the matches' worth is seen."""
+    import copy
+
+    from .pipeline import Pipeline
+
+    plain = copy.deepcopy(config)
+    plain["matcher"] = {"name": "none"}
+    baseline = Pipeline(plain).run(pair, seed=seed).metrics["EPE"]
+    ratio = epe / baseline if baseline > 0 else float("inf")
+    verdict = (f"the matches made it {ratio:.2f}x worse" if ratio > 1.0 else f"the matches made it {1 / ratio:.2f}x better"
+               if ratio < 1.0 else "the matches changed nothing")
+    return (f"compare: --matcher none on the same pair gives EPE {baseline * 1000:.1f} mm; "
+            f"{config['matcher']['name']}: {epe * 1000:.1f} mm ({verdict})")
 
 
 def cmd_eval(args) -> int:
