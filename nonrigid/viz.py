@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -178,6 +179,167 @@ def _point_size(num_points: int, panel_pixels: float) -> float:
     return float(np.clip(0.6 * panel_pixels / np.sqrt(max(num_points, 1)), 2.0, 10.0))
 
 
+@dataclass
+class _PreviewData:
+    """The checked inputs of one preview: float64 points, int64 faces (or None), image size, error colour range,
+    and the per-point error of the warped source in mm with the title of its scalar bar."""
+
+    src: np.ndarray
+    tgt: np.ndarray
+    warped: np.ndarray
+    src_faces: Optional[np.ndarray]
+    tgt_faces: Optional[np.ndarray]
+    width: int
+    height: int
+    error_range_mm: tuple[float, float]
+    error_mm: np.ndarray
+    bar_title: str
+
+
+def _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm) -> _PreviewData:
+    """:func:`render_preview`'s arguments checked and converted; ValueError when they do not fit together.
+
+    Without ``errors`` the error is each warped point's distance to its nearest target point.
+    """
+    src_np, tgt_np, warped_np = _points("src", src), _points("tgt", tgt), _points("warped", warped)
+    if warped_np.shape != src_np.shape:
+        raise ValueError(f"warped must have the shape of src {src_np.shape}, got {warped_np.shape}")
+    src_f = _faces("src_faces", src_faces, src_np.shape[0])
+    tgt_f = _faces("tgt_faces", tgt_faces, tgt_np.shape[0])
+    if len(size) != 2 or min(int(size[0]), int(size[1])) < 16:
+        raise ValueError(f"size must be (width, height) of at least 16 pixels, got {tuple(size)}")
+    if src_np.shape[0] == 0 or tgt_np.shape[0] == 0:
+        raise ValueError(f"nothing to draw: src {src_np.shape}, tgt {tgt_np.shape}")
+    low, high = (float(v) for v in error_range_mm)
+    if not low < high:
+        raise ValueError(f"error_range_mm must be (low, high) with low < high, got {tuple(error_range_mm)}")
+    if errors is not None:
+        err_m = _numpy(errors, np.float64).reshape(-1)
+        if err_m.shape[0] != src_np.shape[0]:
+            raise ValueError(f"errors must be (N,) = ({src_np.shape[0]},), got {tuple(_numpy(errors).shape)}")
+        bar_title = "error (mm)"
+    else:
+        from scipy.spatial import cKDTree
+
+        err_m = cKDTree(tgt_np).query(warped_np, k=1)[0]
+        bar_title = "distance to target (mm)"
+    return _PreviewData(src_np, tgt_np, warped_np, src_f, tgt_f, int(size[0]), int(size[1]), (low, high),
+                        err_m * 1000.0, bar_title)
+
+
+def _geometry(points: np.ndarray, faces: Optional[np.ndarray]):
+    """A pyvista surface mesh when ``faces`` has any, else a point cloud."""
+    import pyvista as pv
+
+    if faces is not None and faces.size:
+        return pv.PolyData.from_regular_faces(points, faces)
+    return pv.PolyData(points)
+
+
+class _Scene:
+    """A three-panel off-screen pyvista plotter and how this module draws into a panel: legend and text styles,
+    with the text size (points) scaled with the image height."""
+
+    def __init__(self, width: int, height: int) -> None:
+        import pyvista as pv
+
+        self.panel_width = width / 3
+        self.height = height
+        self.plotter = pv.Plotter(off_screen=True, shape=(1, 3), window_size=(width, height), border=False)
+        # Same-length labels and one box size, so both legends are drawn at the same scale.
+        self.legend_style = dict(bcolor=None, border=False, size=(0.3, 0.1), loc="lower left", face="circle")
+        # Fixed-size text actors (a corner annotation would rescale each panel's text differently).
+        self.font = max(5, round(11 * height / 600))
+        self.text_style = dict(position=(0.02, 0.97), viewport=True, font_size=self.font, color="black")
+
+    def add(self, mesh, faces: Optional[np.ndarray], num_points: int, **kwargs) -> None:
+        """Meshes smooth-shaded, clouds as spheres about as large as their mean spacing across a panel."""
+        if faces is not None and faces.size:
+            self.plotter.add_mesh(mesh, smooth_shading=True, **kwargs)
+        else:
+            size = _point_size(num_points, min(self.panel_width, self.height))
+            self.plotter.add_mesh(mesh, render_points_as_spheres=True, point_size=size, **kwargs)
+
+    def label(self, line: str) -> None:
+        """Text at the panel's top left; lines grow down from the top."""
+        actor = self.plotter.add_text(line, **self.text_style)
+        actor.GetTextProperty().SetVerticalJustificationToTop()
+
+    def add_legend(self, entries: list) -> None:
+        self.plotter.add_legend(entries, **self.legend_style)
+
+
+def _draw_overlay(scene: _Scene, panel: int, moving, data: _PreviewData, tgt_mesh, text: str,
+                  moving_label: str) -> None:
+    """Panel ``panel``: the (warped) source ``moving`` in orange over the target in blue, with a legend."""
+    scene.plotter.subplot(0, panel)
+    scene.add(moving, data.src_faces, data.src.shape[0], color=SRC_COLOR)
+    scene.add(tgt_mesh, data.tgt_faces, data.tgt.shape[0], color=TGT_COLOR)
+    scene.label(text)
+    scene.add_legend([[moving_label, SRC_COLOR], ["target", TGT_COLOR]])
+
+
+def _draw_errors(scene: _Scene, panel: int, error_mesh, data: _PreviewData) -> None:
+    """Panel ``panel``: the warped source ``error_mesh`` coloured by its error (mm, fixed range, NaN grey), a
+    scalar bar, and the median / max of the finite errors."""
+    scene.plotter.subplot(0, panel)
+    font = scene.font
+    scene.add(
+        error_mesh, data.src_faces, data.src.shape[0], scalars=data.bar_title, cmap=ERROR_CMAP,
+        clim=data.error_range_mm, nan_color="lightgrey",
+        scalar_bar_args=dict(
+            title="mm", color="black", vertical=True, position_x=0.84, position_y=0.12,
+            width=0.07, height=0.7, n_labels=6, fmt="%.0f", title_font_size=round(1.4 * font), label_font_size=font,
+        ),
+    )
+    err_mm = data.error_mm
+    finite = err_mm[np.isfinite(err_mm)]
+    stats = f"median {np.median(finite):.1f} mm, max {finite.max():.1f} mm" if finite.size else "no finite values"
+    if finite.size < err_mm.size:
+        stats += f" ({err_mm.size - finite.size} unknown, grey)"
+    scene.label(f"{data.bar_title.split(' (')[0]}\n{stats}")
+
+
+def _frame_all(scene: _Scene, data: _PreviewData) -> None:
+    """One camera for all three panels (linked), framing everything that is drawn anywhere."""
+    everything = np.concatenate([data.src, data.tgt, data.warped])
+    everything = everything[np.isfinite(everything).all(axis=1)]  # a NaN row must not spoil the framing
+    if everything.shape[0] == 0:
+        raise ValueError("every point has a NaN or infinite coordinate")
+    position, focal, up, clip = _view(everything, scene.panel_width / scene.height)
+    scene.plotter.link_views()
+    camera = scene.plotter.renderers[0].camera
+    camera.position, camera.focal_point, camera.up = tuple(position), tuple(focal), tuple(up)
+    camera.view_angle = 30.0
+    camera.clipping_range = clip
+
+
+def _render(data: _PreviewData, title: str) -> np.ndarray:
+    """The (height, width, 3) image of the three panels ("before", "after", errors)."""
+    src_mesh, tgt_mesh = _geometry(data.src, data.src_faces), _geometry(data.tgt, data.tgt_faces)
+    warped_mesh = _geometry(data.warped, data.src_faces)
+    error_mesh = _geometry(data.warped, data.src_faces)
+    error_mesh.point_data[data.bar_title] = data.error_mm
+    scene = _Scene(data.width, data.height)
+    try:
+        scene.plotter.set_background("white")
+        _draw_overlay(scene, 0, src_mesh, data, tgt_mesh, f"before\n{title}" if title else "before", "source")
+        _draw_overlay(scene, 1, warped_mesh, data, tgt_mesh, "after", "warped")
+        _draw_errors(scene, 2, error_mesh, data)
+        _frame_all(scene, data)
+        return scene.plotter.screenshot(None, return_img=True)
+    finally:
+        scene.plotter.close()
+
+
+def _save_image(path: Path, image: np.ndarray) -> None:
+    """Write ``image`` to ``path`` atomically, in the format of its extension."""
+    from PIL import Image
+
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format=_IMAGE_FORMATS[path.suffix.lower()])
+
+
 def render_preview(
     path: str | os.PathLike,
     src: Any,
@@ -220,115 +382,10 @@ def render_preview(
         RuntimeError: no off-screen OpenGL is available here (see :func:`check_offscreen_rendering`);
             nothing is written then.
     """
-    src_np, tgt_np, warped_np = _points("src", src), _points("tgt", tgt), _points("warped", warped)
-    if warped_np.shape != src_np.shape:
-        raise ValueError(f"warped must have the shape of src {src_np.shape}, got {warped_np.shape}")
-    src_f = _faces("src_faces", src_faces, src_np.shape[0])
-    tgt_f = _faces("tgt_faces", tgt_faces, tgt_np.shape[0])
-    if len(size) != 2 or min(int(size[0]), int(size[1])) < 16:
-        raise ValueError(f"size must be (width, height) of at least 16 pixels, got {tuple(size)}")
-    width, height = int(size[0]), int(size[1])
-    if src_np.shape[0] == 0 or tgt_np.shape[0] == 0:
-        raise ValueError(f"nothing to draw: src {src_np.shape}, tgt {tgt_np.shape}")
-    low, high = (float(v) for v in error_range_mm)
-    if not low < high:
-        raise ValueError(f"error_range_mm must be (low, high) with low < high, got {tuple(error_range_mm)}")
-    if errors is not None:
-        err_m = _numpy(errors, np.float64).reshape(-1)
-        if err_m.shape[0] != src_np.shape[0]:
-            raise ValueError(f"errors must be (N,) = ({src_np.shape[0]},), got {tuple(_numpy(errors).shape)}")
-        bar_title = "error (mm)"
-    else:
-        from scipy.spatial import cKDTree
-
-        err_m = cKDTree(tgt_np).query(warped_np, k=1)[0]
-        bar_title = "distance to target (mm)"
-    err_mm = err_m * 1000.0
+    data = _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm)
     path = _image_path(path)
-
     check_offscreen_rendering()  # raises RuntimeError rather than letting VTK crash this process
-    import pyvista as pv
-
-    def geometry(points: np.ndarray, faces: Optional[np.ndarray]):
-        if faces is not None and faces.size:
-            return pv.PolyData.from_regular_faces(points, faces)
-        return pv.PolyData(points)
-
-    panel_w = width / 3
-    aspect = panel_w / height
-
-    def add(plotter, mesh, faces, num_points, **kwargs):
-        if faces is not None and faces.size:
-            plotter.add_mesh(mesh, smooth_shading=True, **kwargs)
-        else:
-            plotter.add_mesh(
-                mesh, render_points_as_spheres=True, point_size=_point_size(num_points, min(panel_w, height)), **kwargs
-            )
-
-    src_mesh, tgt_mesh = geometry(src_np, src_f), geometry(tgt_np, tgt_f)
-    warped_mesh = geometry(warped_np, src_f)
-    error_mesh = geometry(warped_np, src_f)
-    error_mesh.point_data[bar_title] = err_mm
-
-    plotter = pv.Plotter(off_screen=True, shape=(1, 3), window_size=(width, height), border=False)
-    try:
-        plotter.set_background("white")
-        # Same-length labels and one box size, so both legends are drawn at the same scale.
-        legend = dict(bcolor=None, border=False, size=(0.3, 0.1), loc="lower left", face="circle")
-        # Fixed-size text actors (a corner annotation would rescale each panel's text differently).
-        font = max(5, round(11 * height / 600))  # text in points: scale it with the image
-        text = dict(position=(0.02, 0.97), viewport=True, font_size=font, color="black")
-
-        def label(line: str) -> None:
-            actor = plotter.add_text(line, **text)
-            actor.GetTextProperty().SetVerticalJustificationToTop()  # lines grow down from the top
-
-        plotter.subplot(0, 0)
-        add(plotter, src_mesh, src_f, src_np.shape[0], color=SRC_COLOR)
-        add(plotter, tgt_mesh, tgt_f, tgt_np.shape[0], color=TGT_COLOR)
-        label(f"before\n{title}" if title else "before")
-        plotter.add_legend([["source", SRC_COLOR], ["target", TGT_COLOR]], **legend)
-
-        plotter.subplot(0, 1)
-        add(plotter, warped_mesh, src_f, src_np.shape[0], color=SRC_COLOR)
-        add(plotter, tgt_mesh, tgt_f, tgt_np.shape[0], color=TGT_COLOR)
-        label("after")
-        plotter.add_legend([["warped", SRC_COLOR], ["target", TGT_COLOR]], **legend)
-
-        plotter.subplot(0, 2)
-        add(
-            plotter, error_mesh, src_f, src_np.shape[0], scalars=bar_title, cmap=ERROR_CMAP,
-            clim=(low, high), nan_color="lightgrey",
-            scalar_bar_args=dict(
-                title="mm", color="black", vertical=True, position_x=0.84, position_y=0.12,
-                width=0.07, height=0.7, n_labels=6, fmt="%.0f", title_font_size=round(1.4 * font), label_font_size=font,
-            ),
-        )
-        finite = err_mm[np.isfinite(err_mm)]
-        stats = f"median {np.median(finite):.1f} mm, max {finite.max():.1f} mm" if finite.size else "no finite values"
-        if finite.size < err_mm.size:
-            stats += f" ({err_mm.size - finite.size} unknown, grey)"
-        label(f"{bar_title.split(' (')[0]}\n{stats}")
-
-        # One camera for all three panels, framing everything that is drawn anywhere.
-        everything = np.concatenate([src_np, tgt_np, warped_np])
-        everything = everything[np.isfinite(everything).all(axis=1)]  # a NaN row must not spoil the framing
-        if everything.shape[0] == 0:
-            raise ValueError("every point has a NaN or infinite coordinate")
-        position, focal, up, clip = _view(everything, aspect)
-        plotter.link_views()
-        camera = plotter.renderers[0].camera
-        camera.position, camera.focal_point, camera.up = tuple(position), tuple(focal), tuple(up)
-        camera.view_angle = 30.0
-        camera.clipping_range = clip
-        image = plotter.screenshot(None, return_img=True)
-    finally:
-        plotter.close()
-
-    from PIL import Image
-
-    with atomic_path(path) as tmp:
-        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format=_IMAGE_FORMATS[path.suffix.lower()])
+    _save_image(path, _render(data, title))
     return path
 
 
