@@ -29,6 +29,7 @@ import torch
 from diffpcr.config import DiffPCRConfig, presets
 from diffpcr.model import DiffPCR, load_model
 from diffpcr.preprocess import calibrate_neighbour_limits
+from nonrigid.devices import synchronize
 
 __all__ = ["bench_matcher", "procedural_pair", "bench_pair", "time_model"]
 
@@ -72,11 +73,6 @@ def bench_pair(testdata: Optional[Path]) -> tuple[torch.Tensor, torch.Tensor, st
     return src, tgt, f"procedural wavy sheet ({src.shape[0]} / {tgt.shape[0]} points; real test data not found)"
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def time_model(model: DiffPCR, src: torch.Tensor, tgt: torch.Tensor, repeats: int, steps: int = _STEPS_TIMED,
                seed: int = 0) -> dict:
     """Median seconds of preprocessing, backbone + Lepard head, and one reverse step (module docstring).
@@ -99,15 +95,15 @@ def time_model(model: DiffPCR, src: torch.Tensor, tgt: torch.Tensor, repeats: in
         for rep in range(int(repeats) + 1):  # the first round warms up kernels and allocators, not counted
             t0 = time.perf_counter()
             batch = model.build_batch([src], [tgt])
-            _sync(device)
+            synchronize(device)
             t1 = time.perf_counter()
             coarse = model.encode(batch)
             model.lepard(coarse)
-            _sync(device)
+            synchronize(device)
             t2 = time.perf_counter()
             gen = torch.Generator(device=device).manual_seed(int(seed))
             model.sample(coarse, steps=int(steps), generator=gen, init="gaussian")
-            _sync(device)
+            synchronize(device)
             t3 = time.perf_counter()
             if rep > 0:
                 pre.append(t1 - t0)

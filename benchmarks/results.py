@@ -50,9 +50,10 @@ from typing import Optional
 import numpy as np
 import torch
 
+from nonrigid.devices import synchronize
 from nonrigid.errors import InputError
-from nonrigid.evaluation import append_result, read_results
-from nonrigid.fsutil import file_sha256, write_json, write_text
+from nonrigid.evaluation import read_results
+from nonrigid.fsutil import append_jsonl, file_sha256, to_plain, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 
 __all__ = [
@@ -307,7 +308,7 @@ class RowCache:
         row.setdefault("measured", _stamp())
         if row.get("status") == "ok":
             self.rows[row["key"]] = row
-            append_result(self.path, row)
+            append_jsonl(self.path, row)
         return row
 
 
@@ -378,11 +379,6 @@ class _Run:
         return load_4dmatch_npz(src.path, max_points=io.get("max_points", 30000), seed=self.seed, name=src.name)
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 # ------------------------------------------------------------------------------------------------- matcher table
 def _encode(model, pair, seed: int, device: torch.device):
     """``match_pair``'s first half (``diffpcr.model.encode_pair``: cap the clouds, build the batch, encode) with
@@ -391,7 +387,7 @@ def _encode(model, pair, seed: int, device: torch.device):
 
     t0 = time.perf_counter()
     coarse, _ = encode_pair(model, pair, model.cfg.backbone.max_points, int(seed))
-    _sync(device)
+    synchronize(device)
     return coarse, time.perf_counter() - t0
 
 
@@ -407,7 +403,7 @@ def _sample_and_extract(model, coarse, pair, setting: MatcherSetting, seed: int,
         n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
         corr = extract_correspondences(result.matrix[0, :n, :m], coarse.src_points[0, :n], coarse.tgt_points[0, :m],
                                        pair.src, pair.tgt, cc.threshold, cc.mutual)
-    _sync(device)
+    synchronize(device)
     return corr, time.perf_counter() - t0
 
 
@@ -804,24 +800,9 @@ def _sampling_figure(run: _Run, sections: dict, previous: Optional[dict]) -> dic
     except RuntimeError as exc:  # no off-screen OpenGL
         return {"status": "skipped", "reason": f"not rendered ({exc})"}
     figure = {"status": "ok", "file": "img/results_sampling_steps.png", "dataset": name, "pair": src.name,
-              "stats": _plain(stats)}
+              "stats": to_plain(stats)}
     run.cache.put({"key": key, "kind": "figure", "status": "ok", "figure": figure})
     return figure
-
-
-def _plain(value):
-    """JSON-ready copy: tensors / numpy values to lists and floats."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, torch.Tensor):
-        return _plain(value.detach().cpu().tolist())
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    return value
 
 
 # ------------------------------------------------------------------------------------------------- header facts
@@ -882,7 +863,7 @@ def _weights_info(path: Path, sha: str) -> dict:
         data = payload.get("data") or {}
         info.update(preset=ckpt.config.preset, use_timestep=bool(ckpt.config.denoiser.use_timestep),
                     step=payload.get("step"), epoch=payload.get("epoch"),
-                    training_data=_plain(data.get("train_split") or data.get("data")))
+                    training_data=to_plain(data.get("train_split") or data.get("data")))
     except InputError as exc:
         info["error"] = exc.message
     return info
@@ -1197,7 +1178,7 @@ def run_results(args) -> int:
                                                              previous.get("figures", {}).get("sampling_steps"))}
     results["claims"] = check_claims(results)
     results["cache"] = {"folder": str(opts.cache), "computed": run.cache.computed, "reused": run.cache.reused}
-    write_json(results_path, _plain(results))
+    write_json(results_path, to_plain(results))
     write_text(opts.out / "RESULTS.md", render_page(results))
     run.log(f"wrote {opts.out / 'RESULTS.md'} ({run.cache.computed} rows computed, {run.cache.reused} reused)")
     return 0

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from nonrigid.errors import InputError
+from nonrigid.fsutil import append_jsonl as _append_jsonl  # flushed and fsynced
 
 from .config import DiffPCRConfig, from_dict, to_dict
 from .data import Collate, FourDMatchPairs, split_root
@@ -187,11 +188,6 @@ def _set_rng_state(state: dict) -> None:
         torch.set_rng_state(state["torch"].cpu())
         if "cuda" in state and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
-
-
-def _append_jsonl(path: Path, row: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(row) + "\n")
 
 
 def _trim_log(path: Path, step: int) -> None:

@@ -13,6 +13,7 @@ from typing import Optional
 
 import torch
 
+from nonrigid.devices import synchronize
 from nonrigid.errors import NumericalError
 from nonrigid.types import Correspondences, PointCloudPair
 
@@ -110,8 +111,7 @@ class NDPBackend:
             preset = DEFAULT_CHAMFER_PRESET
             result = NDPOptimizer(cfg).fit(src, tgt)
             warnings.warn(f"NDP: {fallback}; fitted without correspondences", RuntimeWarning, stacklevel=2)
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+        synchronize(self.device)
         if result.diagnostics.get("non_finite_levels"):
             # the optimiser keeps the last finite parameters; the pipeline stops the pair instead of
             # returning a deformation whose fit silently ended early

@@ -27,6 +27,7 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError
+from .fsutil import check_file
 
 __all__ = [
     "DEPTH_SCALE_MM",
@@ -50,15 +51,6 @@ EXR_FLOW_CHANNELS = ("B", "G", "R")
 EXR_FLOW_FLIP = np.array([1.0, -1.0, -1.0])
 
 
-def _check_file(path: Path) -> None:
-    if not path.exists():
-        raise InputError(path, "file not found")
-    if path.is_dir():
-        raise InputError(path, "is a folder, expected a file")
-    if path.stat().st_size == 0:
-        raise InputError(path, "file is empty")
-
-
 def read_depth_png(path: str | os.PathLike) -> np.ndarray:
     """A 16-bit depth image -> (H, W) uint16, values as stored (no scaling).
 
@@ -68,7 +60,7 @@ def read_depth_png(path: str | os.PathLike) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     path = Path(path)
-    _check_file(path)
+    check_file(path)
     try:
         with Image.open(path) as img:
             mode = img.mode
@@ -85,7 +77,7 @@ def read_depth_png(path: str | os.PathLike) -> np.ndarray:
 
 
 def _load_matrix(path: Path, what: str) -> np.ndarray:
-    _check_file(path)
+    check_file(path)
     try:
         mat = np.loadtxt(path, ndmin=2)
     except ValueError as exc:
@@ -148,7 +140,7 @@ def read_flow_exr(path: str | os.PathLike) -> np.ndarray:
     when present instead), multiplied by :data:`EXR_FLOW_FLIP`. Needs the ``OpenEXR`` package.
     """
     path = Path(path)
-    _check_file(path)
+    check_file(path)
     try:
         import OpenEXR
     except ImportError:

@@ -1,20 +1,26 @@
-"""Atomic file writes (a temporary name in the same folder, then a rename), folder locks and folder swaps."""
+"""File helpers: atomic writes (a temporary name in the same folder, then a rename), fsynced JSON-lines appends,
+JSON-ready copies of values (:func:`to_plain`), input-file checks, folder locks and folder swaps."""
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import errno
 import fcntl
 import hashlib
 import json
 import os
 import socket
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["atomic_path", "write_json", "write_text", "file_sha256", "folder_lock", "LOCK_NAME", "exchange_folders"]
+from .errors import InputError
+
+__all__ = ["atomic_path", "write_json", "write_text", "append_jsonl", "to_plain", "check_file", "file_sha256",
+           "folder_lock", "LOCK_NAME", "exchange_folders"]
 
 #: The lock file ``eval`` and ``run`` hold in their output folder while they write into it.
 LOCK_NAME = ".lock"
@@ -57,6 +63,64 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
     write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
+def append_jsonl(path: str | os.PathLike, row: dict) -> None:
+    """Append ``row`` to ``path`` as one JSON line (the file is created when missing), flushed and fsynced before
+    returning, so a row once written survives a kill or a power cut. The line is encoded before the file is
+    opened: a row that cannot be encoded leaves the file untouched."""
+    line = json.dumps(row) + "\n"
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(line)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def to_plain(value: Any) -> Any:
+    """A JSON-ready copy of ``value`` built from dicts, lists, str, int, float, bool and None.
+
+    - dict: str keys, converted values; list and tuple: list; a dataclass instance: the dict of its fields.
+    - torch tensor: nested lists of Python numbers (detached, on the CPU; a 0-d tensor gives a number);
+      numpy array: ``tolist()``; numpy scalar: its Python value.
+    - os.PathLike: its path string.
+    - None, bool, int, float and str are kept, NaN and ±inf included (``json`` writes them as NaN / Infinity).
+    - anything else: ``str(value)``.
+
+    The result is also what ``torch.load(weights_only=True)`` accepts. torch and numpy are not imported here:
+    a value can only be a tensor or an array if its library is loaded already.
+    """
+    np = sys.modules.get("numpy")
+    if np is not None and isinstance(value, np.generic):  # before float: np.float64 is a float subclass
+        return to_plain(value.item())
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, dict):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
+        return value.detach().cpu().tolist()
+    if np is not None and isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    return str(value)
+
+
+def check_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path, after checking that it names a non-empty file; InputError (file not found, is a
+    folder, file is empty) otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "file not found")
+    if path.is_dir():
+        raise InputError(path, "is a folder, expected a file")
+    if path.stat().st_size == 0:
+        raise InputError(path, "file is empty")
+    return path
+
+
 def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     """Hex SHA-256 of a file's bytes, read in ``chunk``-byte blocks."""
     digest = hashlib.sha256()
@@ -74,8 +138,6 @@ def folder_lock(folder: str | os.PathLike, command: str) -> Iterator[Path]:
     that holds it. The kernel drops the lock when the holder exits, killed or not, so a stale
     ``.lock`` file never blocks a rerun.
     """
-    from .errors import InputError
-
     folder = Path(folder)
     lock_path = folder / LOCK_NAME
     fh = open(lock_path, "a+", encoding="utf-8")

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .errors import InputError, InputWarning, collect_warnings
-from .fsutil import atomic_path
+from .fsutil import atomic_path, check_file
 from .pointfiles import check_mesh_header, read_pcd
 from .types import Correspondences, MeshData, PointCloudPair
 
@@ -58,15 +58,6 @@ class LoadedGeometry:
 
     points: np.ndarray
     mesh: Optional[MeshData] = None
-
-
-def _check_file(path: Path) -> None:
-    if not path.exists():
-        raise InputError(path, "file not found")
-    if path.is_dir():
-        raise InputError(path, "is a folder, expected a file")
-    if path.stat().st_size == 0:
-        raise InputError(path, "file is empty")
 
 
 #: Larger coordinates are refused: no capture is that big in metres, and float32 squared distances
@@ -232,7 +223,7 @@ def read_geometry(path: str | os.PathLike) -> LoadedGeometry:
     ext = path.suffix.lower()
     if ext not in MESH_EXTS + POINT_EXTS:
         raise InputError(path, f"unknown extension {ext or '(none)'!r}; expected one of {', '.join(MESH_EXTS + POINT_EXTS)}")
-    _check_file(path)
+    check_file(path)
     if ext in HEADERLESS_TEXT_EXTS:
         with open(path, "rb") as fh:
             fh.seek(-1, os.SEEK_END)
@@ -251,7 +242,7 @@ def pair_seed(name: str, seed: int = 0) -> int:
 
 def _open_npz(path: Path):
     """(the open NpzFile, its set of keys); InputError when the file is missing, empty or not an .npz."""
-    _check_file(path)
+    check_file(path)
     try:
         data = np.load(path, allow_pickle=False)
         return data, set(data.keys())

@@ -34,6 +34,7 @@ import torch
 
 from . import __version__
 from .config import apply_overrides, build_dataclass, deep_merge, load_yaml
+from .devices import synchronize
 from .errors import InputError, NumericalError, collect_warnings
 from .fsutil import write_json
 from .io import load_4dmatch_npz, load_pair, pair_seed
@@ -153,11 +154,6 @@ def _plugin_options(section: dict) -> dict:
     return {k: v for k, v in section.items() if k != "name"}
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 class Pipeline:
     """Runs the stages for one pair at a time with a resolved ``config`` (see :func:`resolve_config`)."""
 
@@ -223,7 +219,7 @@ class Pipeline:
         t0 = time.perf_counter()
         with torch.no_grad():
             corr = self.matcher.match(pair)
-        _sync(self.device)
+        synchronize(self.device)
         match_seconds = time.perf_counter() - t0
         uses_matches = getattr(self.matcher, "produces_matches", True)
         return self._register(pair, corr if uses_matches else None, seed, timings={"match": match_seconds})
@@ -250,7 +246,7 @@ class Pipeline:
             t0 = time.perf_counter()
             with torch.no_grad():
                 corr = self.pruner.prune(pair, corr)
-            _sync(self.device)
+            synchronize(self.device)
             timings["prune"] = time.perf_counter() - t0
             diagnostics["prune"] = dict(corr.meta.get("prune", {}))
             diagnostics["num_correspondences_kept"] = len(corr)
@@ -258,14 +254,14 @@ class Pipeline:
         t0 = time.perf_counter()
         backend = build_backend(self.backend_name, _plugin_options(self.config["backend"]), device=self.device, seed=seed)
         deformation = backend.fit(pair, corr if uses_matches else None)
-        _sync(self.device)
+        synchronize(self.device)
         timings["deform"] = time.perf_counter() - t0
         diagnostics["backend"] = dict(getattr(deformation, "diagnostics", {}))
 
         t0 = time.perf_counter()
         with torch.no_grad():
             flow = deformation.warp(pair.src) - pair.src
-        _sync(self.device)
+        synchronize(self.device)
         timings["interpolate"] = time.perf_counter() - t0
         if not torch.isfinite(flow).all():
             raise NumericalError("interpolate", f"{pair.name}: the fitted deformation produced non-finite flow")

@@ -17,6 +17,8 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
+from .fsutil import to_plain
+
 __all__ = [
     "MeshData",
     "PointCloudPair",
@@ -207,7 +209,7 @@ class Deformation(torch.nn.Module):
             "class": f"{cls.__module__}:{cls.__qualname__}",
             "init_kwargs": self.init_kwargs(),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
-            "diagnostics": _plain(self.diagnostics),
+            "diagnostics": to_plain(self.diagnostics),
         }
         path = os.fspath(path)
         tmp = path + ".tmp"
@@ -217,23 +219,6 @@ class Deformation(torch.nn.Module):
     @classmethod
     def load(cls, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> "Deformation":
         return load_deformation(path, map_location)
-
-
-def _plain(obj: Any) -> Any:
-    """Diagnostics reduced to JSON-like values, so ``torch.load(weights_only=True)`` accepts them."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu().tolist()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if obj is None or isinstance(obj, (bool, int, float, str)):
-        return obj
-    return str(obj)
 
 
 def _deformation_packages() -> set[str]:

@@ -11,7 +11,6 @@ workers or on the order in which they finish.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import os
@@ -24,6 +23,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..fsutil import to_plain
 from .pair import SynthFailure, make_pair, rigid_fit_residual
 from .presets import SynthConfig, get_preset
 from .render import require_open3d
@@ -210,16 +210,6 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
-def _plain(value):
-    if dataclasses.is_dataclass(value):
-        return {k: _plain(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
 def _remove_previous(out: Path) -> None:
     """Delete the pair files a previous run listed in its manifest (and nothing else)."""
     manifest = out / MANIFEST_NAME
@@ -337,7 +327,7 @@ def generate(
         "only_splits": None if only_splits is None else sorted(only_splits),
         "splits": {name: [s.name for s in specs if s.split == name and s.name in used] for name in SPLITS},
         "shapes": [{"name": s.name, "split": s.split, "source": s.source} for s in specs if s.name in used],
-        "config": _plain(config),
+        "config": to_plain(config),
         "pairs": done,
         "failed": failed,
     }
