@@ -20,7 +20,7 @@ class BackboneConfig:
     """KPConv-FPN backbone and its preprocessing (grid subsampling, radius neighbours)."""
 
     first_subsampling_dl: float = 0.01
-    """Grid size dl_0 of level 0, in metres (4DMatch 0.01); level l uses dl_l = dl_0 · 2^l (diffpcr.md §1)."""
+    """Grid size dl_0 of level 0, in metres (4DMatch 0.01); level l uses dl_l = dl_0 · 2^l (docs/DIFFPCR.md §R1)."""
     subsample_input: bool = False
     """False (4DMatch reference): level 0 is the raw input points. True: level 0 is the input grid-subsampled
     at dl_0 (3DMatch-style voxelised input; fewer level-0 points, a cheaper first level)."""
@@ -46,10 +46,10 @@ class BackboneConfig:
     neighbour_limits: list[int] | None = None
     """Per-level cap K_l on radius neighbours (conv, pool and upsample of level l; nearest kept). None = no cap
     (every neighbour within the radius). Calibrate once with ``diffpcr.preprocess.calibrate_neighbour_limits``
-    and store the result here (diffpcr.md §12 #15): it is never recomputed at test time."""
+    and store the result here (§R12 #15): it is never recomputed at test time."""
     max_points: int = 30000
     """Cap on input points per cloud: callers draw ``diffpcr.preprocess.cap_indices`` before ``build_batch`` and
-    subsample per-point data (s2t_flow) with the same indices (diffpcr.md §2)."""
+    subsample per-point data (s2t_flow) with the same indices (§R2)."""
     grid_arithmetic: str = "float32"
     """Arithmetic of voxel keys and radius tests. "float32" mirrors the reference C++ (float coordinates), so
     points lying exactly on voxel faces, common in 4DMatch clouds back-projected from millimetre depth, fall into
@@ -92,37 +92,37 @@ def _lepard_layers() -> list[str]:
 
 @dataclass
 class TransformerConfig:
-    """The Lepard-style repositioning transformer and its matching heads (diffpcr.md §3–§7)."""
+    """The Lepard-style repositioning transformer and its matching heads (§R3–§R7)."""
 
     feature_dim: int = 528
     """Feature width d; must equal ``BackboneConfig.feature_dim`` (divisible by 6 and by ``n_heads``)."""
     n_heads: int = 4
-    """Attention heads; the per-head logit scale is √(d/H) (diffpcr.md §12 #10, official)."""
+    """Attention heads; the per-head logit scale is √(d/H) (§R12 #10, official)."""
     layer_types: list[str] = field(default_factory=_lepard_layers)
     """Layer sequence: "self", "cross" (attention) and "positioning" (matching head → soft Procrustes →
     re-encode the source positions)."""
     rotary_voxel: float = 0.04
-    """Voxel size s_vox (metres) that positions are divided by before the rotary encoding (§4)."""
+    """Voxel size s_vox (metres) that positions are divided by before the rotary encoding (§R4)."""
     rotary_base: float = 10000.0
     """Frequency base of the rotary encoding: ω_k = base^(−2k/D), D = d/3."""
     sinkhorn_iters: int = 3
-    """Log-domain Sinkhorn iterations of every matching head (§6)."""
+    """Log-domain Sinkhorn iterations of every matching head (§R6)."""
     dustbin_init: float = 1.0
-    """Initial value of each matching head's learnable dustbin score α (§6)."""
+    """Initial value of each matching head's learnable dustbin score α (§R6)."""
     max_condition_num: float = 40.0
-    """Soft-Procrustes gate: a fit with σ_max/σ_min ≥ this is replaced by the identity (§7; 0 = never warp)."""
+    """Soft-Procrustes gate: a fit with σ_max/σ_min ≥ this is replaced by the identity (§R7; 0 = never warp)."""
     topk_sample_rate: float = 1.0
-    """K = int(max(N, M) · rate) entries of the matrix feed the soft Procrustes (§7, §12 #6)."""
+    """K = int(max(N, M) · rate) entries of the matrix feed the soft Procrustes (§R7, §R12 #6)."""
     procrustes_weight_eps: float = 1e-4
-    """Weights are normalised by (Σ|w| + eps) before the weighted Kabsch (§7)."""
+    """Weights are normalised by (Σ|w| + eps) before the weighted Kabsch (§R7)."""
     compat_official: bool = False
-    """True: the shipped code's matching head (W_P on both sides, logit scale 1/d; §12 #8, #9). False: the
+    """True: the shipped code's matching head (W_P on both sides, logit scale 1/d; §R12 #8, #9). False: the
     paper's separate W_P, W_Q and 1/√d."""
 
 
 @dataclass
 class DenoiserConfig:
-    """The denoising module g_θ (paper Algorithm 1; diffpcr.md §8)."""
+    """The denoising module g_θ (paper Algorithm 1; §R8)."""
 
     feature_dim: int = 528
     """Feature width d; must equal ``BackboneConfig.feature_dim``."""
@@ -139,24 +139,24 @@ class DenoiserConfig:
     dustbin_init: float = 1.0
     """Initial dustbin score; one parameter shared by the input and the output projection (as official)."""
     max_condition_num: float = 40.0
-    """Condition-number gate of the soft Procrustes on Sinkhorn(E^t) (§7)."""
+    """Condition-number gate of the soft Procrustes on Sinkhorn(E^t) (§R7)."""
     topk_sample_rate: float = 1.0
     """K = int(max(N, M) · rate) top entries of Sinkhorn(E^t) feed the soft Procrustes."""
     procrustes_weight_eps: float = 1e-4
     """Weight normaliser eps of the soft Procrustes."""
     use_timestep: bool = True
     """Condition on t (paper g_θ(E^t, t, C)): sinusoidal embedding (width d) → 2-layer MLP → added to both
-    streams before each layer (§12 #1). False = the official network, which ignores t."""
+    streams before each layer (§R12 #1). False = the official network, which ignores t."""
     timestep_base: float = 10000.0
     """Frequency base of the sinusoidal timestep embedding."""
     compat_official: bool = False
-    """True: shared W_P and 1/d logits (§12 #8, #9) and sigmoid(E^t) as the Sinkhorn input in training only
-    (§12 #2). False: separate W_Q, 1/√d, identity input transform in training and sampling."""
+    """True: shared W_P and 1/d logits (§R12 #8, #9) and sigmoid(E^t) as the Sinkhorn input in training only
+    (§R12 #2). False: separate W_Q, 1/√d, identity input transform in training and sampling."""
 
 
 @dataclass
 class DiffusionConfig:
-    """Forward process and training-time noising (diffpcr.md §9)."""
+    """Forward process and training-time noising (§R9)."""
 
     num_steps: int = 1000
     """T, the number of diffusion steps (indices t = 0..T−1)."""
@@ -165,12 +165,12 @@ class DiffusionConfig:
     max_beta: float = 0.999
     """Upper clip of β_t."""
     t_per_sample: bool = True
-    """Draw t ~ U{0..T−1} per batch element (paper, §12 #12); False = one t for the whole batch (official)."""
+    """Draw t ~ U{0..T−1} per batch element (paper, §R12 #12); False = one t for the whole batch (official)."""
 
 
 @dataclass
 class SamplerConfig:
-    """Reverse (DDIM) sampling at inference (paper Algorithm 3; diffpcr.md §9, §12 #3–#5)."""
+    """Reverse (DDIM) sampling at inference (paper Algorithm 3; §R9, §R12 #3–#5)."""
 
     steps: int = 20
     """S, the number of denoiser calls; timesteps int(linspace(0, start, S+1)) reversed."""
@@ -187,7 +187,7 @@ class SamplerConfig:
 
 @dataclass
 class CorrespondenceConfig:
-    """Coarse correspondences from the final matrix (diffpcr.md §11, §12 #5)."""
+    """Coarse correspondences from the final matrix (§R11, §R12 #5)."""
 
     threshold: float = 0.2
     """Keep entries of Ê_0 above this (the official sigmoid(E) > 0.55 is E > logit(0.55) ≈ 0.2007)."""
@@ -197,7 +197,7 @@ class CorrespondenceConfig:
 
 @dataclass
 class LossConfig:
-    """Training losses (diffpcr.md §10, §12 #11): L = w_M·L_M + w_W·L_W + w_S·L_simple."""
+    """Training losses (§R10, §R12 #11): L = w_M·L_M + w_W·L_W + w_S·L_simple."""
 
     focal_alpha: float = 0.25
     """Focal α."""
@@ -221,7 +221,7 @@ class LossConfig:
     recall_threshold: float = 0.2
     """Confidence threshold of the (mutual) predicted matches used for that recall."""
     gt_match_radius: float = 0.024
-    """E⁰: mutual nearest neighbours closer than this (metres) after the GT warp (§9)."""
+    """E⁰: mutual nearest neighbours closer than this (metres) after the GT warp (§R9)."""
     gt_flow_k: int = 3
     """Dense source points blended (IDW) into the coarse GT flow."""
     gt_flow_min_dist: float = 1e-10
@@ -230,7 +230,7 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation (diffpcr.md §10)."""
+    """Optimisation (§R10)."""
 
     optimizer: str = "sgd"
     """"sgd" (official) or "adam" (faster to converge for the small CPU preset)."""
@@ -363,7 +363,7 @@ def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
     """A copy of ``cfg`` that behaves like the shipped Diff-Reg code (to load its weights and reproduce it):
     shared W_P and 1/d logits, sigmoid Sinkhorn input in training, no timestep input, η = 1 with noise at the
     last step, sigmoid output with threshold 0.55, one t per batch, unsupervised positioning layers
-    (diffpcr.md §12 #1, #2, #4, #5, #8, #9, #12)."""
+    (§R12 #1, #2, #4, #5, #8, #9, #12)."""
     out = from_dict(to_dict(cfg) | {"preset": cfg.preset})
     out.transformer.compat_official = True
     out.denoiser.compat_official = True

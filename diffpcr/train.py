@@ -7,8 +7,8 @@
   ``--val-data`` folder), as written by ``nonrigid synth`` (``diffpcr.data``).
 - Neighbour limits K_l: calibrated once from the training split at the start of a fresh run
   (``preprocess.calibrate_neighbour_limits``, unaugmented pairs in name order) unless the config already has them;
-  stored in the config and so in every checkpoint; never recomputed at test time (diffpcr.md §12 #15).
-- Optimisation (diffpcr.md §10): SGD(lr 0.015, momentum 0.93, weight decay 1e-6) or Adam (``train.optimizer``,
+  stored in the config and so in every checkpoint; never recomputed at test time (docs/DIFFPCR.md §R12 #15).
+- Optimisation (§R10): SGD(lr 0.015, momentum 0.93, weight decay 1e-6) or Adam (``train.optimizer``,
   the small preset's choice), ExponentialLR(γ) stepped once per epoch, ``train.batch_size`` pairs per process and
   step; optional global-norm clipping (``train.grad_clip_norm``); a step whose gradient norm is not finite is
   skipped (``train.skip_nonfinite_grad``) and counted in the log.
@@ -33,7 +33,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Optional
 
@@ -48,8 +48,9 @@ from .data import Collate, FourDMatchPairs, split_root
 from .model import DiffPCR, load_checkpoint, match_pair, needs_find_unused_parameters, save_checkpoint
 from .preprocess import calibrate_neighbour_limits
 
-__all__ = ["TrainOptions", "DistInfo", "init_distributed", "build_optimizer", "build_scheduler", "matcher_metrics",
-           "validate", "train", "register_cli", "main"]
+__all__ = ["TrainOptions", "TrainState", "DistInfo", "init_distributed", "build_optimizer", "build_scheduler",
+           "build_training", "resume_training", "train_step", "matcher_metrics", "validate", "train", "register_cli",
+           "main"]
 
 
 @dataclass
@@ -127,7 +128,7 @@ def build_optimizer(model: torch.nn.Module, cfg) -> torch.optim.Optimizer:
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg) -> torch.optim.lr_scheduler.ExponentialLR:
-    """ExponentialLR(γ = ``lr_decay``), stepped once per epoch (diffpcr.md §10)."""
+    """ExponentialLR(γ = ``lr_decay``), stepped once per epoch (§R10)."""
     return torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=cfg.lr_decay)
 
 
@@ -226,17 +227,48 @@ def _val_root(opts: TrainOptions) -> Optional[Path]:
     return data / "val" if (data / "val").is_dir() else None
 
 
-def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
-    """Run (or resume) a training run; returns a summary {step, epoch, skipped, best_score, last_val, out}.
+LOSS_KEYS = ("loss", "matching", "warping", "simple", "recall")
+"""The losses of one step, in the order of ``train_log.jsonl``'s columns."""
 
-    ``cfg`` is ignored when ``opts.resume`` is set (the checkpoint's config is used, with ``opts.epochs``).
-    Raises InputError for bad data folders or checkpoints.
+
+@dataclass
+class TrainState:
+    """Where a run stands; saved in every checkpoint as ``train_state`` (plain values) and restored on resume.
+
+    Fields:
+        epoch: finished epochs; step: steps taken in all (skipped ones included); batch_in_epoch: batches of
+            the current epoch done (a run resumed mid-epoch continues after them); skipped: steps skipped for a
+            non-finite gradient; best_score: highest validation IR + NFMR so far (None before any validation);
+            last_val: ``{step, score}`` of the latest validation, or None; world: processes of the run that
+            wrote it (recorded, never restored).
     """
-    from tqdm import tqdm
 
-    dist_info = init_distributed(opts.device)
-    device = dist_info.device
-    out = Path(opts.out)
+    epoch: int = 0
+    step: int = 0
+    batch_in_epoch: int = 0
+    skipped: int = 0
+    best_score: Optional[float] = None
+    last_val: Optional[dict] = None
+    world: int = 1
+
+    def to_dict(self) -> dict:
+        """The fields as a plain dict, in declaration order (a checkpoint's ``train_state``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, saved: dict, world: int) -> "TrainState":
+        """The state a checkpoint's ``train_state`` records (fields it lacks keep their defaults), in a run of
+        ``world`` processes."""
+        state = cls(world=world)
+        for f in fields(cls):
+            if f.name != "world" and f.name in saved:
+                setattr(state, f.name, saved[f.name])
+        return state
+
+
+def _run_config(cfg: Optional[DiffPCRConfig], opts: TrainOptions):
+    """The run's config and the checkpoint it resumes from (None for a fresh run): a resumed run takes the
+    checkpoint's config; ``opts.epochs`` overrides ``train.epochs``. InputError for bad --epochs/--max-steps."""
     ckpt = None
     if opts.resume is not None:
         ckpt = load_checkpoint(opts.resume, "cpu")
@@ -247,155 +279,260 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         cfg.train.epochs = int(opts.epochs)
     if opts.max_steps is not None and int(opts.max_steps) < 0:
         raise InputError("--max-steps", f"must be >= 0, got {opts.max_steps}")
+    return cfg, ckpt
+
+
+def _calibrate_limits(cfg: DiffPCRConfig, train_root: Path, dist_info: DistInfo) -> None:
+    """Set ``backbone.neighbour_limits`` once, on rank 0, from the unaugmented training pairs in name order
+    (diffpcr.md §2), and share them with the other ranks."""
+    limits = None
+    if dist_info.main:
+        pairs = FourDMatchPairs(train_root, cfg, augment=False, seed=cfg.train.seed)
+        limits = calibrate_neighbour_limits(pairs.clouds(), cfg.backbone)
+    cfg.backbone.neighbour_limits = [int(k) for k in _broadcast(limits, dist_info)]
+
+
+def build_training(cfg: DiffPCRConfig, device: torch.device):
+    """(model, optimizer, scheduler) of a fresh run: the model initialised from ``train.seed`` on ``device``."""
+    torch.manual_seed(cfg.train.seed)
+    model = DiffPCR(cfg).to(device)
+    optimizer = build_optimizer(model, cfg.train)
+    scheduler = build_scheduler(optimizer, cfg.train)
+    return model, optimizer, scheduler
+
+
+def resume_training(ckpt, model: DiffPCR, optimizer: torch.optim.Optimizer, scheduler, world: int) -> TrainState:
+    """Load a checkpoint's model, optimizer and scheduler states and RNG states; return its TrainState."""
+    model.load_state_dict(ckpt.model_state)
+    if ckpt.payload.get("optimizer") is not None:
+        optimizer.load_state_dict(ckpt.payload["optimizer"])
+    if ckpt.payload.get("scheduler") is not None:
+        scheduler.load_state_dict(ckpt.payload["scheduler"])
+    state = TrainState.from_dict(ckpt.payload.get("train_state", {}), world)
+    _set_rng_state(ckpt.payload.get("rng"))
+    return state
+
+
+def _prepare_out(out: Path, cfg: DiffPCRConfig, step: int) -> None:
+    """Rank 0: drop log rows past ``step`` (a fresh start empties an earlier attempt's logs) and write the
+    resolved config."""
+    from nonrigid.config import dump_yaml
+    from nonrigid.fsutil import write_text
+
+    for log in ("train_log.jsonl", "val_log.jsonl"):
+        _trim_log(out / log, step)
+    write_text(out / "config.yaml", dump_yaml(to_dict(cfg)))
+
+
+def _wrap_distributed(model: DiffPCR, cfg: DiffPCRConfig, dist_info: DistInfo) -> torch.nn.Module:
+    """The module the steps call: ``model`` itself, or DistributedDataParallel around it under torchrun."""
+    if not dist_info.distributed:
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+
+    return DistributedDataParallel(model, find_unused_parameters=needs_find_unused_parameters(cfg))
+
+
+def train_step(net: torch.nn.Module, batch, optimizer: torch.optim.Optimizer, params: list, clip: float,
+               generator: torch.Generator, skip_nonfinite: bool):
+    """One optimisation step on ``batch``: losses, backward, gradient clipping to ``clip`` (global norm), then the
+    optimizer step, or none when the gradient norm is not finite and ``skip_nonfinite`` is set.
+
+    Returns (losses dict, gradient norm before clipping, skipped).
+    """
+    losses = net(batch, generator=generator)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    skipped = not bool(torch.isfinite(grad_norm)) and skip_nonfinite
+    if skipped:
+        optimizer.zero_grad(set_to_none=True)
+    else:
+        optimizer.step()
+    return losses, grad_norm, skipped
+
+
+def _mean_losses(losses: dict, dist_info: DistInfo) -> list[float]:
+    """The step's :data:`LOSS_KEYS` values, averaged over the ranks."""
+    values = torch.stack([losses[k].detach().float() for k in LOSS_KEYS])
+    if dist_info.distributed:
+        import torch.distributed as dist
+
+        dist.all_reduce(values)
+        values /= dist_info.world
+    return values.tolist()
+
+
+class _StepLog:
+    """Rank 0's ``train_log.jsonl`` rows and progress bar; every rank times its steps."""
+
+    def __init__(self, path: Path, dist_info: DistInfo, total: int, progress: bool) -> None:
+        from tqdm import tqdm
+
+        self.path = path
+        self.dist_info = dist_info
+        self.bar = tqdm(total=total, disable=not (progress and dist_info.main), desc="train", unit="step",
+                        dynamic_ncols=True)
+        self.last_time = time.perf_counter()
+
+    def step(self, state: TrainState, epoch: int, values: list[float], lr: float, grad_norm, skipped: bool) -> None:
+        now = time.perf_counter()
+        if self.dist_info.main:
+            row = {"step": state.step, "epoch": epoch, "world": self.dist_info.world}
+            row.update({k: float(v) for k, v in zip(LOSS_KEYS, values)})
+            row.update({"lr": lr, "grad_norm": float(grad_norm), "skipped": skipped, "skipped_total": state.skipped,
+                        "seconds": now - self.last_time})
+            _append_jsonl(self.path, row)
+            self.bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.2e}", skipped=state.skipped)
+        self.last_time = now
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+@dataclass
+class _Run:
+    """Everything one training run's loop works with (built by :func:`train`)."""
+
+    cfg: DiffPCRConfig
+    opts: TrainOptions
+    dist_info: DistInfo
+    out: Path
+    model: DiffPCR
+    net: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    state: TrainState
+    train_set: FourDMatchPairs
+    val_set: Optional[FourDMatchPairs]
+    data_record: dict
+    sampler: object
+    max_steps: int
+    log: _StepLog
+
+
+def _save(run: _Run, name: str) -> None:
+    """Rank 0: write checkpoint ``name`` (model, optimizer, scheduler, train state, RNG states, data folders)."""
+    if not run.dist_info.main:
+        return
+    save_checkpoint(run.out / name, run.model, optimizer=run.optimizer.state_dict(),
+                    scheduler=run.scheduler.state_dict(), epoch=run.state.epoch, step=run.state.step,
+                    train_state=run.state.to_dict(), rng=_rng_state(), data=run.data_record)
+
+
+def _validate_and_keep_best(run: _Run) -> None:
+    """Validate (when there is a validation set), log the row and save ``best.pt`` on a new best IR + NFMR."""
+    if run.val_set is None:
+        return
+    state = run.state
+    metrics = validate(run.model, run.val_set, run.opts.val_steps, run.cfg.train.seed, run.dist_info,
+                       run.opts.val_limit)
+    score = metrics["IR"] + metrics["NFMR"]
+    state.last_val = {"step": state.step, "score": score}
+    if run.dist_info.main:
+        _append_jsonl(run.out / "val_log.jsonl", {"step": state.step, "epoch": state.epoch, **metrics, "score": score})
+    if state.best_score is None or score > state.best_score:
+        state.best_score = score
+        _save(run, "best.pt")
+
+
+def _train_epoch(run: _Run, collate_fn) -> bool:
+    """The current epoch's remaining batches, one step each; True when ``max_steps`` ends the run inside it."""
+    from torch.utils.data import DataLoader
+
+    tc, state, device = run.cfg.train, run.state, run.dist_info.device
+    params = [p for p in run.model.parameters() if p.requires_grad]
+    clip = float("inf") if tc.grad_clip_norm is None else float(tc.grad_clip_norm)
+    epoch = state.epoch
+    run.sampler.set_epoch(epoch)
+    run.train_set.set_epoch(epoch)
+    indices = list(run.sampler)[state.batch_in_epoch * tc.batch_size:]
+    loader = DataLoader(run.train_set, batch_size=tc.batch_size, sampler=indices, collate_fn=collate_fn,
+                        num_workers=run.opts.workers)
+    for batch in loader:
+        if state.step >= run.max_steps:
+            return True
+        batch = batch.to(device)
+        gen = torch.Generator(device=device).manual_seed(_step_seed(tc.seed, run.dist_info.rank, state.step))
+        losses, grad_norm, skipped = train_step(run.net, batch, run.optimizer, params, clip, gen,
+                                                tc.skip_nonfinite_grad)
+        state.skipped += int(skipped)
+        state.step += 1
+        state.batch_in_epoch += 1
+        values = _mean_losses(losses, run.dist_info)
+        run.log.step(state, epoch, values, run.optimizer.param_groups[0]["lr"], grad_norm, skipped)
+        if run.opts.save_every and state.step % int(run.opts.save_every) == 0:
+            _save(run, "last.pt")
+    return state.batch_in_epoch * tc.batch_size < len(run.sampler)  # max_steps reached inside the epoch
+
+
+def _finish_distributed(dist_info: DistInfo) -> None:
+    if dist_info.distributed:
+        import torch.distributed as dist
+
+        dist.barrier()
+        dist.destroy_process_group()
+
+
+def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
+    """Run (or resume) a training run; returns a summary {step, epoch, skipped, best_score, last_val, out}.
+
+    ``cfg`` is ignored when ``opts.resume`` is set (the checkpoint's config is used, with ``opts.epochs``).
+    Raises InputError for bad data folders or checkpoints.
+    """
+    from torch.utils.data.distributed import DistributedSampler
+
+    dist_info = init_distributed(opts.device)
+    out = Path(opts.out)
+    cfg, ckpt = _run_config(cfg, opts)
     tc = cfg.train
 
     train_root = split_root(opts.data, "train")
     train_set = FourDMatchPairs(train_root, cfg, augment=True, seed=tc.seed)
     val_root = _val_root(opts)
     val_set = FourDMatchPairs(val_root, cfg, augment=False, seed=tc.seed) if val_root is not None else None
-
     if dist_info.main:
         out.mkdir(parents=True, exist_ok=True)
     if ckpt is None and cfg.backbone.neighbour_limits is None:
-        limits = None
-        if dist_info.main:  # once, from the unaugmented training pairs in name order (diffpcr.md §2)
-            limits = calibrate_neighbour_limits(FourDMatchPairs(train_root, cfg, augment=False, seed=tc.seed).clouds(),
-                                                cfg.backbone)
-        cfg.backbone.neighbour_limits = [int(k) for k in _broadcast(limits, dist_info)]
+        _calibrate_limits(cfg, train_root, dist_info)
 
-    torch.manual_seed(tc.seed)
-    model = DiffPCR(cfg).to(device)
-    optimizer = build_optimizer(model, tc)
-    scheduler = build_scheduler(optimizer, tc)
-    state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "skipped": 0, "best_score": None, "last_val": None,
-             "world": dist_info.world}
-    if ckpt is not None:
-        model.load_state_dict(ckpt.model_state)
-        if ckpt.payload.get("optimizer") is not None:
-            optimizer.load_state_dict(ckpt.payload["optimizer"])
-        if ckpt.payload.get("scheduler") is not None:
-            scheduler.load_state_dict(ckpt.payload["scheduler"])
-        saved = ckpt.payload.get("train_state", {})
-        state.update({k: saved[k] for k in state if k in saved and k != "world"})
-        _set_rng_state(ckpt.payload.get("rng"))
-    if dist_info.main:  # a fresh start (step 0) empties an earlier attempt's logs
-        for log in ("train_log.jsonl", "val_log.jsonl"):
-            _trim_log(out / log, state["step"])
+    model, optimizer, scheduler = build_training(cfg, dist_info.device)
+    if ckpt is None:
+        state = TrainState(world=dist_info.world)
+    else:
+        state = resume_training(ckpt, model, optimizer, scheduler, dist_info.world)
     if dist_info.main:
-        from nonrigid.config import dump_yaml
-        from nonrigid.fsutil import write_text
-
-        write_text(out / "config.yaml", dump_yaml(to_dict(cfg)))
-
-    net = model
-    if dist_info.distributed:
-        from torch.nn.parallel import DistributedDataParallel
-
-        net = DistributedDataParallel(model, find_unused_parameters=needs_find_unused_parameters(cfg))
-
-    from torch.utils.data import DataLoader
-    from torch.utils.data.distributed import DistributedSampler
+        _prepare_out(out, cfg, state.step)
+    net = _wrap_distributed(model, cfg, dist_info)
 
     sampler = DistributedSampler(train_set, num_replicas=dist_info.world, rank=dist_info.rank, shuffle=True,
                                  seed=tc.seed, drop_last=False)
     batches_per_epoch = math.ceil(len(sampler) / tc.batch_size)
     max_steps = opts.max_steps if opts.max_steps is not None else tc.epochs * batches_per_epoch
-    params = [p for p in model.parameters() if p.requires_grad]
-    clip = float("inf") if tc.grad_clip_norm is None else float(tc.grad_clip_norm)
-
-    def save(name: str) -> None:
-        if not dist_info.main:
-            return
-        save_checkpoint(out / name, model, optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
-                        epoch=state["epoch"], step=state["step"], train_state=dict(state), rng=_rng_state(),
-                        data={"data": str(opts.data), "val_data": None if opts.val_data is None else str(opts.val_data),
-                              "train_split": str(train_root), "val_split": None if val_root is None else str(val_root)})
-
-    def run_validation() -> None:
-        if val_set is None:
-            return
-        metrics = validate(model, val_set, opts.val_steps, tc.seed, dist_info, opts.val_limit)
-        score = metrics["IR"] + metrics["NFMR"]
-        state["last_val"] = {"step": state["step"], "score": score}
-        if dist_info.main:
-            _append_jsonl(out / "val_log.jsonl", {"step": state["step"], "epoch": state["epoch"], **metrics,
-                                                   "score": score})
-        if state["best_score"] is None or score > state["best_score"]:
-            state["best_score"] = score
-            save("best.pt")
-
-    total_to_run = max(0, min(max_steps, tc.epochs * batches_per_epoch) - state["step"])
-    bar = tqdm(total=total_to_run, disable=not (opts.progress and dist_info.main), desc="train", unit="step",
-               dynamic_ncols=True)
+    data_record = {"data": str(opts.data), "val_data": None if opts.val_data is None else str(opts.val_data),
+                   "train_split": str(train_root), "val_split": None if val_root is None else str(val_root)}
     collate_fn = Collate(cfg.backbone)
     model.train()
-    last_time = time.perf_counter()
-    while state["epoch"] < tc.epochs and state["step"] < max_steps:
-        epoch = state["epoch"]
-        sampler.set_epoch(epoch)
-        train_set.set_epoch(epoch)
-        indices = list(sampler)[state["batch_in_epoch"] * tc.batch_size:]
-        loader = DataLoader(train_set, batch_size=tc.batch_size, sampler=indices, collate_fn=collate_fn,
-                            num_workers=opts.workers)
-        stopped = False
-        for batch in loader:
-            if state["step"] >= max_steps:
-                stopped = True
-                break
-            batch = batch.to(device)
-            gen = torch.Generator(device=device).manual_seed(_step_seed(tc.seed, dist_info.rank, state["step"]))
-            losses = net(batch, generator=gen)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
-            finite = bool(torch.isfinite(grad_norm))
-            skipped = not finite and tc.skip_nonfinite_grad
-            if skipped:
-                optimizer.zero_grad(set_to_none=True)
-                state["skipped"] += 1
-            else:
-                optimizer.step()
-            state["step"] += 1
-            state["batch_in_epoch"] += 1
-            values = torch.stack([losses[k].detach().float() for k in ("loss", "matching", "warping", "simple",
-                                                                        "recall")])
-            if dist_info.distributed:
-                import torch.distributed as dist
-
-                dist.all_reduce(values)
-                values /= dist_info.world
-            now = time.perf_counter()
-            if dist_info.main:
-                row = {"step": state["step"], "epoch": epoch, "world": dist_info.world}
-                row.update({k: float(v) for k, v in zip(("loss", "matching", "warping", "simple", "recall"),
-                                                        values.tolist())})
-                row.update({"lr": optimizer.param_groups[0]["lr"], "grad_norm": float(grad_norm),
-                            "skipped": skipped, "skipped_total": state["skipped"], "seconds": now - last_time})
-                _append_jsonl(out / "train_log.jsonl", row)
-                bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.2e}", skipped=state["skipped"])
-            last_time = now
-            bar.update(1)
-            if opts.save_every and state["step"] % int(opts.save_every) == 0:
-                save("last.pt")
-        if stopped or state["batch_in_epoch"] * tc.batch_size < len(sampler):
-            break  # max_steps reached inside the epoch
+    log = _StepLog(out / "train_log.jsonl", dist_info,
+                   total=max(0, min(max_steps, tc.epochs * batches_per_epoch) - state.step), progress=opts.progress)
+    run = _Run(cfg, opts, dist_info, out, model, net, optimizer, scheduler, state, train_set, val_set, data_record,
+               sampler, max_steps, log)
+    while state.epoch < tc.epochs and state.step < max_steps:
+        if _train_epoch(run, collate_fn):
+            break
         scheduler.step()
-        state["epoch"] += 1
-        state["batch_in_epoch"] = 0
-        run_validation()
-        save("last.pt")
-    bar.close()
-    if state["last_val"] is None or state["last_val"]["step"] != state["step"]:
-        run_validation()
-    save("last.pt")
-    if dist_info.distributed:
-        import torch.distributed as dist
-
-        dist.barrier()
-        dist.destroy_process_group()
-    return {"step": state["step"], "epoch": state["epoch"], "skipped": state["skipped"],
-            "best_score": state["best_score"], "last_val": state["last_val"], "out": str(out),
-            "neighbour_limits": list(cfg.backbone.neighbour_limits)}
+        state.epoch += 1
+        state.batch_in_epoch = 0
+        _validate_and_keep_best(run)
+        _save(run, "last.pt")
+    log.close()
+    if state.last_val is None or state.last_val["step"] != state.step:
+        _validate_and_keep_best(run)
+    _save(run, "last.pt")
+    _finish_distributed(dist_info)
+    return {"step": state.step, "epoch": state.epoch, "skipped": state.skipped, "best_score": state.best_score,
+            "last_val": state.last_val, "out": str(out), "neighbour_limits": list(cfg.backbone.neighbour_limits)}
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -179,7 +179,7 @@ def test_backbone_init_starts_the_chain_at_the_lepard_matrix(coarse_and_model, m
         res = model.sample(coarse, steps=3, init="backbone")
         lepard = model.lepard(coarse).matrix
     assert len(seen) == 3
-    assert torch.equal(seen[0][0], lepard)  # E^T = the Lepard matrix (diffpcr.md §12 #3)
+    assert torch.equal(seen[0][0], lepard)  # E^T = the Lepard matrix (docs/DIFFPCR.md §R12 #3)
     assert seen[0][1].tolist() == [999, 999] and seen[-1][1].tolist() == [333, 333]
     assert torch.equal(res.initial.matrix, lepard)
 
