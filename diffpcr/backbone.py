@@ -1,4 +1,4 @@
-"""KPFCN backbone: the KPConv encoder and the coarse head that gives the superpoint features (diffpcr.md §1).
+"""KPFCN backbone: the KPConv encoder and the coarse head that gives the superpoint features (docs/DIFFPCR.md §R1).
 
 Widths scale with ``first_feats`` = F (4DMatch F = 128, i.e. the reference ``first_feats_dim`` 256 halved by its
 simple block): level l has width w_l = 2F·2^l (256, 512, 1024, 2048).

@@ -5,7 +5,7 @@ folder is ``DIR/train``, ``DIR/val``, ``DIR/test``; a folder without split sub-f
 (:func:`split_root`). Pairs are found with ``nonrigid.fourdmatch.find_pairs`` (sorted names) and read with
 ``nonrigid.io.load_4dmatch_npz`` (relation R·(s + s2t_flow) + t ≈ t_pc; the flow is subsampled with the points).
 
-Augmentation (diffpcr.md §1, Lepard's 4DMatch loader), in float64:
+Augmentation (docs/DIFFPCR.md §R1, Lepard's 4DMatch loader), in float64:
 - with probability ``TrainConfig.augment_rotation_prob`` a rotation A = Euler zyx, angles uniform in ±``augment_rotation_deg`` (180 = Lepard's [0, 2π)³), is
   applied to the source or to the target (a fair coin picks which). Source: s' = A s, the deformed source
   A(s + f) stays consistent, R' = R Aᵀ. Target: t_pc' = A t_pc, R' = A R, t' = A t. The official loader always
@@ -92,7 +92,7 @@ class TrainBatch:
 
     Fields:
         kp: the backbone input (``diffpcr.preprocess.build_batch`` of the B sources and targets).
-        dense_src: B tensors (N_b, 3), the source points (the dense side of the coarse GT flow, diffpcr.md §9).
+        dense_src: B tensors (N_b, 3), the source points (the dense side of the coarse GT flow, §R9).
         s2t_flow: B tensors (N_b, 3), their flow.
         rot: (B, 3, 3), trans: (B, 3) the rigid parts.
         names: B pair names.

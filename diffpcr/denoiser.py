@@ -1,15 +1,15 @@
-"""The denoising module g_θ (paper Algorithm 1; diffpcr.md §8, §12 #1, #2, #13).
+"""The denoising module g_θ (paper Algorithm 1; docs/DIFFPCR.md §R8, §R12 #1, #2, #13).
 
 One call, with the backbone's coarse nodes P̂, Q̂ and raw features F_s, F_t fixed for the pair:
-  1. E^t is masked on a COPY (padded entries excluded; the caller's tensor is never modified, §12 #13);
-  2. Ẽ = Sinkhorn(φ(E^t)), dustbin dropped, φ = identity in training and sampling alike (§12 #2; the log-domain
+  1. E^t is masked on a COPY (padded entries excluded; the caller's tensor is never modified, §R12 #13);
+  2. Ẽ = Sinkhorn(φ(E^t)), dustbin dropped, φ = identity in training and sampling alike (§R12 #2; the log-domain
      Sinkhorn accepts any real input). ``compat_official`` uses φ = sigmoid in training only, as shipped;
   3. (R, t) = soft Procrustes on the top-K entries of Ẽ with the condition-number gate;
   4. P̂' = R P̂ + t (rigid warp, also for deformable data; target unchanged);
   5. Θ(P̂'), Θ(Q̂);
   6. an interleaved self/cross transformer (``n_layers``, paper 6) on (F_s, F_t) with those encodings; with
      ``use_timestep`` a sinusoidal embedding of t (width d) → Linear–SiLU–Linear is added to both streams before
-     each layer (paper g_θ(E^t, t, C); the official network ignores t, §12 #1);
+     each layer (paper g_θ(E^t, t, C); the official network ignores t, §R12 #1);
   7. logits S = ⟨Θ(P̂')W_P f, Θ(Q̂)W_Q g⟩/√d with the denoiser's own projections;
   8. Ê_0 = Sinkhorn(S), dustbin dropped, in [0, 1].
 E^t reaches Ê_0 only through the rigid fit, which feeds a gradient-free positional encoding: steps 1–4 run
@@ -97,7 +97,7 @@ class Denoiser(nn.Module):
         valid = src_mask[:, :, None] & tgt_mask[:, None, :]
         x = torch.where(valid, e_t, torch.full_like(e_t, float("-inf")))  # a new tensor: E^t is never modified
         if self.cfg.compat_official and self.training:
-            x = torch.sigmoid(x)  # official training-only input map (diffpcr.md §12 #2)
+            x = torch.sigmoid(x)  # official training-only input map (§R12 #2)
         return log_sinkhorn(x, self.matching.sinkhorn.dustbin.detach(), src_mask, tgt_mask, self.cfg.sinkhorn_iters)
 
     def forward(self, e_t: torch.Tensor, t: torch.Tensor, coarse: CoarseFeatures) -> DenoiserOutput:

@@ -1,5 +1,5 @@
 """Gaussian diffusion over matching matrices and the DDIM sampler (paper Eqs. matrix_reparam, eps_est_new,
-ddim_sampling_new, sigma_t_new and Algorithm 3; diffpcr.md §9, §12 #3, #4).
+ddim_sampling_new, sigma_t_new and Algorithm 3; docs/DIFFPCR.md §R9, §R12 #3, #4).
 
 Index convention: t = 0..T−1 in code (1..T in the paper). Cosine schedule (Nichol & Dhariwal):
 g(τ) = cos²(((τ/T) + s)/(1 + s) · π/2), β_t = min(1 − g(t+1)/g(t), max_beta), ᾱ_t = Π_{k≤t}(1 − β_k).
@@ -8,7 +8,7 @@ DDIM step t → n with Ê_0 = g_θ(E^t):
     ε̂ = (E^t − √ᾱ_t Ê_0)/√(1 − ᾱ_t)
     σ = η √((1 − ᾱ_n)/(1 − ᾱ_t)) √(1 − ᾱ_t/ᾱ_n)
     E^n = √ᾱ_n Ê_0 + √(1 − ᾱ_n − σ²) ε̂ + σ z,   z ~ N(0, I), z = 0 at the last step (paper; the official code
-    draws z at every step, diffpcr.md §12 #4: ``noise_at_last=True``).
+    draws z at every step, §R12 #4: ``noise_at_last=True``).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def q_sample(e0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, schedule: C
 
 def sample_timesteps(batch: int, schedule: CosineSchedule, per_sample: bool = True,
                      generator: Optional[torch.Generator] = None, device=None) -> torch.Tensor:
-    """Training timesteps t ~ U{0..T−1}: (B,) int64, one per element (paper, §12 #12) or one repeated."""
+    """Training timesteps t ~ U{0..T−1}: (B,) int64, one per element (paper, §R12 #12) or one repeated."""
     num = batch if per_sample else 1
     t = torch.randint(0, schedule.num_steps, (num,), generator=generator,
                       device=generator.device if generator is not None else device)
@@ -171,10 +171,10 @@ def ddim_sample(
     Args:
         denoise_fn: (e_t (B, N, M), t (B,) int64) → Ê_0 (B, N, M); e.g. ``lambda e, t: denoiser(e, t, coarse).e0_hat``.
         e_init: (B, N, M) E^T: Gaussian noise (``init = "gaussian"``) or the backbone's matrix (``"backbone"``,
-            §12 #3); the caller draws or computes it.
+            §R12 #3); the caller draws or computes it.
         steps: S; eta: η (0 = deterministic DDIM); schedule: CosineSchedule;
         generator: for the σz terms; start_step: τ_0 (None = T−1); return_trajectory: keep every Ê_0;
-        noise_at_last: also add σz at the last step (official code, §12 #4); off = paper (z_1 = 0).
+        noise_at_last: also add σz at the last step (official code, §R12 #4); off = paper (z_1 = 0).
 
     Returns:
         DDIMResult(e0_hat = last Ê_0, state = final E^0, trajectory).

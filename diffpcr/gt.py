@@ -1,4 +1,4 @@
-"""Ground-truth matching matrix E⁰ at the coarse nodes (diffpcr.md §9, Lepard's 4DMatch supervision).
+"""Ground-truth matching matrix E⁰ at the coarse nodes (docs/DIFFPCR.md §R9, Lepard's 4DMatch supervision).
 
 1. Coarse GT flow f(c): IDW of the dense ``s2t_flow`` over the k = 3 nearest dense source points (w = 1/d with
    d ≥ 1e-10, no radius: ``nonrigid.flow.idw_interpolate(radius=None)``).

@@ -1,4 +1,4 @@
-"""Rigid KPConv and the KPFCN blocks, in pure PyTorch (diffpcr.md §1).
+"""Rigid KPConv and the KPFCN blocks, in pure PyTorch (docs/DIFFPCR.md §R1).
 
 Convolution (Thomas et al. 2019, eq. 1–3, rigid, "center" disposition, linear influence, sum aggregation):
 

@@ -1,4 +1,4 @@
-"""Lepard-style initial matcher: the repositioning transformer with its matching heads (diffpcr.md §3).
+"""Lepard-style initial matcher: the repositioning transformer with its matching heads (docs/DIFFPCR.md §R3).
 
 Layers (default) [self, cross, positioning, self, cross], each attention layer with its own weights. A
 positioning layer has its own matching head: Sinkhorn matrix → soft Procrustes (top-K, cond gate) → the source
@@ -130,7 +130,7 @@ class LepardHead(nn.Module):
                 out = self.positioning[i](src, tgt, src_pe, tgt_pe, coarse.src_mask, coarse.tgt_mask)
                 fit = self._fit(out.matrix, coarse)
                 positioning.append(PositioningOutput(out.matrix, fit.raw_rot, fit.raw_trans, fit.degenerate))
-                # The gated fit is (I, 0) where cond ≥ max: the encoding is then unchanged (diffpcr.md §3).
+                # The gated fit is (I, 0) where cond ≥ max: the encoding is then unchanged (§R3).
                 warped = warp_points(coarse.src_points, fit.rot.detach(), fit.trans.detach())
                 src_pe = rotary_encoding(warped, d, c.rotary_voxel, c.rotary_base)
         out = self.final(src, tgt, src_pe, tgt_pe, coarse.src_mask, coarse.tgt_mask)

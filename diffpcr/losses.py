@@ -1,8 +1,8 @@
-"""Training losses (diffpcr.md §10, §12 #11; paper "Framework Training": L = L_M + L_W + L_simple).
+"""Training losses (docs/DIFFPCR.md §R10, §R12 #11; paper "Framework Training": L = L_M + L_W + L_simple).
 
 - Focal loss on a matrix in [0, 1] against E⁰ ∈ {0, 1}: p clamped to [eps, 1 − eps];
   L = mean_{E⁰=1} −α (1 − p)^γ log p + mean_{E⁰=0} −α_neg p^γ log(1 − p), α_neg = α (official) or 1 − α
-  (``balanced``). Padded entries are EXCLUDED (the official code counts them as negatives, §12 #11); an empty
+  (``balanced``). Padded entries are EXCLUDED (the official code counts them as negatives, §R12 #11); an empty
   positive or negative set contributes 0 (no NaN, no host sync).
 - Warping loss L_W: over source nodes with a GT match, the mean over nodes of Σ_xyz |(R̂s + t̂ − s) − (c' − s)|
   with c' = R(s + f) + t (the GT warp), counted only when the coarse recall of the predicted (mutual, thresholded)

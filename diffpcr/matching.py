@@ -1,9 +1,9 @@
-"""Position-enhanced matching logits and their Sinkhorn projection (paper Eq. init_matching; diffpcr.md §6).
+"""Position-enhanced matching logits and their Sinkhorn projection (paper Eq. init_matching; docs/DIFFPCR.md §R6).
 
     S_ij = ⟨Θ(p̂_i) W_P f_i, Θ(q̂_j) W_Q g_j⟩ / √d
 
 Paper default: separate W_P and W_Q and the scale 1/√d. ``compat_official=True`` gives the shipped code: W_P on
-both sides (its W_Q exists but is unused) and the scale 1/d (each side divided by √d) (diffpcr.md §12 #8, #9).
+both sides (its W_Q exists but is unused) and the scale 1/d (each side divided by √d) (§R12 #8, #9).
 The W_Q parameter exists in both modes so that official state dicts load either way.
 """
 

@@ -3,14 +3,14 @@ objective, DDIM sampling, correspondence extraction and checkpoints.
 
 - ``DiffPCR.training_step`` (paper "Framework Training", Algorithm 2): E⁰ = ``gt.coarse_gt_matrix`` (mutual nearest
   neighbours of the GT-warped source nodes and the target nodes within ``loss.gt_match_radius``);
-  L_M + L_W on the Lepard head's matrix and rigid fit; t ~ U{0..T−1} per sample (diffpcr.md §12 #12);
+  L_M + L_W on the Lepard head's matrix and rigid fit; t ~ U{0..T−1} per sample (docs/DIFFPCR.md §R12 #12);
   E^t = q_sample(E⁰, t) without gradient; Ê_0 = g_θ(E^t, t, C) (already Sinkhorn-projected);
   L_simple = focal(Ê_0, E⁰); L = w_M L_M + w_W L_W + w_S L_simple (``losses.total_loss``).
 - ``DiffPCR.sample`` (Algorithm 3): DDIM with S steps (20) and η (0) from E^T = Gaussian noise or the Lepard matrix
-  (``init = "backbone"``, §12 #3). S = 0 returns the Lepard matrix itself: that is the ``oneshot`` matcher.
-  The denoiser's input transform is the identity in training and sampling alike (§12 #2; the module is built
+  (``init = "backbone"``, §R12 #3). S = 0 returns the Lepard matrix itself: that is the ``oneshot`` matcher.
+  The denoiser's input transform is the identity in training and sampling alike (§R12 #2; the module is built
   that way, ``Denoiser.project_input``), so nothing here switches it.
-- ``extract_correspondences`` (§11): mutual nearest neighbours of the final matrix above a threshold (0.2).
+- ``extract_correspondences`` (§R11): mutual nearest neighbours of the final matrix above a threshold (0.2).
 - Checkpoints hold tensors and plain Python values only (``torch.load(weights_only=True)`` reads them) and the
   config as ``config.to_dict``; the neighbour limits K_l travel inside it and are never recomputed at test time.
 """
@@ -73,7 +73,7 @@ class SampleResult(NamedTuple):
     """Output of ``DiffPCR.sample``.
 
     matrix: (B, N, M) the final matching matrix in [0, 1], 0 at padding: the last Ê_0 (paper), the Lepard matrix
-        when steps = 0, sigmoid(E_final) with ``sampler.compat_official`` (diffpcr.md §12 #5).
+        when steps = 0, sigmoid(E_final) with ``sampler.compat_official`` (§R12 #5).
     initial: the Lepard head's output when it was computed (steps = 0 or init = "backbone"), else None.
     trajectory: the Ê_0 of every reverse step in order, when asked for (steps = 0: the Lepard matrix), else None.
     steps: S, the number of denoiser calls.
@@ -88,7 +88,7 @@ class SampleResult(NamedTuple):
 def needs_find_unused_parameters(cfg: DiffPCRConfig) -> bool:
     """Whether some parameter gets no gradient from ``training_step`` (DDP must then search for unused ones).
 
-    - ``compat_official`` matching heads use W_P on both sides, so their W_Q exists but is unused (§12 #8);
+    - ``compat_official`` matching heads use W_P on both sides, so their W_Q exists but is unused (§R12 #8);
     - ``loss.positioning_weight == 0`` leaves the positioning heads unsupervised (their fit only moves a
       gradient-free positional encoding);
     - a zero ``loss.matching_weight`` still back-propagates through the warping loss, a zero
@@ -137,7 +137,7 @@ class DiffPCR(nn.Module):
         """(E⁰ (B, N, M) in {0, 1}, GT warp R(c + f) + t of the source nodes (B, N, 3)), no gradient.
 
         E⁰ = mutual nearest neighbours of the warped source nodes and the target nodes within
-        ``loss.gt_match_radius`` (diffpcr.md §9; ``gt.coarse_gt_matrix`` split in two so that L_W can reuse the
+        ``loss.gt_match_radius`` (§R9; ``gt.coarse_gt_matrix`` split in two so that L_W can reuse the
         warp).
         """
         lc = self.cfg.loss
@@ -176,7 +176,7 @@ class DiffPCR(nn.Module):
         with torch.no_grad():
             noise = torch.randn(e0.shape, generator=generator, dtype=e0.dtype,
                                 device=generator.device if generator is not None else device).to(device)
-            e_t = q_sample(e0, t, noise, self.schedule)  # Algorithm 2 line 4, no gradient (diffpcr.md §9)
+            e_t = q_sample(e0, t, noise, self.schedule)  # Algorithm 2 line 4, no gradient (§R9)
         out = self.denoiser(e_t, t, coarse)
 
         lc = cfg.loss
@@ -248,7 +248,7 @@ class DiffPCR(nn.Module):
 
         result = ddim_sample(denoise, e_init, steps, eta, self.schedule, generator, start_step=start_step,
                              return_trajectory=return_trajectory, noise_at_last=sc.compat_official)
-        if sc.compat_official:  # the shipped code returns sigmoid(E_final) (diffpcr.md §12 #5)
+        if sc.compat_official:  # the shipped code returns sigmoid(E_final) (§R12 #5)
             matrix = torch.sigmoid(result.state)
         else:
             matrix = result.e0_hat
@@ -270,7 +270,7 @@ def extract_correspondences(
     mutual: bool = True,
     meta: Optional[dict] = None,
 ) -> Correspondences:
-    """Coarse correspondences of one pair from its final matrix (diffpcr.md §11).
+    """Coarse correspondences of one pair from its final matrix (§R11).
 
     Keeps (i, j) with matrix[i, j] > threshold that is (if ``mutual``) both the row and the column maximum.
 

@@ -1,13 +1,13 @@
 """KPConv preprocessing without compiled extensions: grid subsampling, radius neighbours, batch pyramid.
 
-Facts reproduced (diffpcr.md §2, "reproduce exactly"):
+Facts reproduced (docs/DIFFPCR.md §R2, "reproduce exactly"):
 
 - **Grid subsampling**, per cloud: origin o = floor(min(p)/dl)·dl per axis, voxel key floor((p − o)/dl), output
   the barycentre of each voxel's members. In ``grid_arithmetic = "float32"`` the origin and the keys are computed
   exactly as the reference C++ does (float coordinates, o = floor(min · (1/dl)) · dl, key = floor((p − o)/dl)),
   which matters on 4DMatch clouds back-projected from millimetre depth: many points lie exactly on voxel faces
   (the real moose pair gives 2040 coarse nodes in float32 arithmetic, as Lepard's export, but 2059 in float64).
-  Barycentres are accumulated in float64 (diffpcr.md §2 recommendation; the C++ sums in float32). Voxels come
+  Barycentres are accumulated in float64 (§R2 recommendation; the C++ sums in float32). Voxels come
   out in ascending key order (x, then y, then z) — the reference order is a hash order, i.e. arbitrary.
 - **Level l + 1** is the grid subsampling of level l's (stored, input-dtype) barycentres at dl_{l+1} = 2·dl_l,
   as in the reference collate; the lattices nest, so memberships equal a direct grid of the raw points up to
@@ -87,7 +87,7 @@ class KPBatch:
         pools: L − 1 tensors (N_{l+1}, K) int64 into ``points[l]`` (radius r_l); shadow N_l.
         upsamples: L − 1 tensors (N_l, K) int64 into ``points[l+1]`` (radius 2 r_l); shadow N_{l+1}.
         lengths: L tensors (2B,) int64, the per-cloud point counts of each level, in stacking order.
-        features: (N_0, 1) input features, constant 1 (diffpcr.md §1).
+        features: (N_0, 1) input features, constant 1 (§R1).
         src_input / tgt_input: the B source / target input clouds as given to ``build_batch``.
     """
 

@@ -1,4 +1,4 @@
-"""Volumetric rotary positional encoding Θ(p) (Lepard; diffpcr.md §4, paper Eq. att_12).
+"""Volumetric rotary positional encoding Θ(p) (Lepard; docs/DIFFPCR.md §R4, paper Eq. att_12).
 
 Positions are measured in voxels, v = p / s_vox. The d channels are split into three blocks [x | y | z] of
 D = d/3 channels; inside the block of axis a, the channel pair (2k, 2k+1) is rotated in its plane by the angle

@@ -1,4 +1,5 @@
-"""Log-domain Sinkhorn with a learnable dustbin (SuperGlue form; diffpcr.md §6, paper §IV-B "Sinkhorn Projection").
+"""Log-domain Sinkhorn with a learnable dustbin (SuperGlue form; docs/DIFFPCR.md §R6, paper §IV-B
+"Sinkhorn Projection").
 
 One row and one column holding the dustbin score α are appended to the (B, N, M) logits. With the valid counts
 n_s (rows) and n_t (columns) of each batch element and c = n_s + n_t, the row marginals are 1/c per real row and

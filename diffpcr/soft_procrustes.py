@@ -1,11 +1,11 @@
-"""Soft Procrustes: a rigid fit from the top-K entries of a soft matching matrix (diffpcr.md §7, paper Eqs. for p̄, q̄,
-H, R, t in §IV-B "Weighted SVD").
+"""Soft Procrustes: a rigid fit from the top-K entries of a soft matching matrix (docs/DIFFPCR.md §R7; paper
+Eqs. for p̄, q̄, H, R, t in §IV-B "Weighted SVD").
 
 K = int(max(N, M) · sample_rate) entries of the flattened (N·M) matrix are taken with ``topk`` (the official code
-sorts all N·M values: same result up to ties, diffpcr.md §12 #6); entries ranked beyond a batch element's own
+sorts all N·M values: same result up to ties, §R12 #6); entries ranked beyond a batch element's own
 int(max(n_s, n_t) · sample_rate) and padded entries get weight 0. The weights w are normalised by (Σ|w| + eps) and
 fed to ``nonrigid.ops.procrustes.weighted_procrustes`` (batched float64 SVD on the input's device, det-corrected,
-§12 #7), whose centroids are the exact weighted means of the paper. A fit whose condition number σ_max/σ_min of H
+§R12 #7), whose centroids are the exact weighted means of the paper. A fit whose condition number σ_max/σ_min of H
 is ≥ ``max_condition_num`` (or that is numerically degenerate) is replaced by (I, 0) by masking, with no host
 synchronisation and no exception.
 """

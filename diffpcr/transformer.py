@@ -1,4 +1,5 @@
-"""Attention layers with rotary positional encoding (Lepard's geometry attention; diffpcr.md §5, paper Eq. att_12).
+"""Attention layers with rotary positional encoding (Lepard's geometry attention; docs/DIFFPCR.md §R5, paper
+Eq. att_12).
 
 One layer L(f, g) updates features f (B, N, d) from a source g (B, M, d):
     q = Θ(p) W_q f,   k = Θ(p') W_k g,   v = W_v g          (rotation on the full d-vector, then the head split)
@@ -6,7 +7,7 @@ One layer L(f, g) updates features f (B, N, d) from a source g (B, M, d):
     m = LN(W_merge concat_h(Σ_j α_ij v_j));  m = LN(MLP([f ‖ m]));  f ← f + m
 with MLP = Linear(2d→2d) – ReLU – Linear(2d→d), no biases, Xavier-uniform init: 10d² + 4d parameters. The
 per-head scale √(d/H) and the two-layer MLP are the official ones (the paper writes √d and "three-layer MLP";
-diffpcr.md §12 #10): kept so that the official weights load.
+§R12 #10): kept so that the official weights load.
 
 Self layer: f ← L(f, f) for each cloud; cross layer: src ← L(src, tgt), then tgt ← L(tgt, updated src). Source
 and target share a layer's weights.
@@ -77,7 +78,7 @@ class AttentionLayer(nn.Module):
         if (x_pe is None) != (source_pe is None):
             raise ValueError("AttentionLayer needs both positional encodings or neither")
         if x_pe is not None:
-            q = rotate(q, x_pe)  # rotation of the full d-vector before the head split (§5)
+            q = rotate(q, x_pe)  # rotation of the full d-vector before the head split (§R5)
             k = rotate(k, source_pe)
         q = q.view(b, n, h, dh).transpose(1, 2)  # (B, H, N, dh)
         k = k.view(b, m_len, h, dh).transpose(1, 2)  # (B, H, M, dh)
@@ -133,7 +134,7 @@ class InterleavedTransformer(nn.Module):
             src: (B, N, d), tgt: (B, M, d) features; src_pe, tgt_pe: their rotary encodings (or None);
             src_mask: (B, N), tgt_mask: (B, M) bool, True = valid (None = all valid).
             step_bias: optional (B, d) vector added to both streams before every layer (the timestep embedding
-                of the denoiser, diffpcr.md §12 #1).
+                of the denoiser, §R12 #1).
 
         Returns:
             (src, tgt) updated features, (B, N, d) and (B, M, d).

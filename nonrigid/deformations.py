@@ -38,7 +38,7 @@ class RigidDeformation(Deformation):
 
 
 class IDWDeformation(Deformation):
-    """Dense flow interpolated from sparse anchors (Lepard's NFMR interpolation, ndp.md §6).
+    """Dense flow interpolated from sparse anchors (Lepard's NFMR interpolation, docs/NDP.md §N6).
 
     anchors: (K, 3) source landmark positions; motions: (K, 3) their displacements. A query point
     moves by the inverse-distance-weighted mean of its ``k`` nearest anchors' motions; neighbours

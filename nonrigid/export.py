@@ -61,7 +61,7 @@ MESH_EXTS = (".ply", ".obj", ".glb", ".off", ".stl")
 POINT_EXTS = (".ply", ".obj", ".glb", ".xyz", ".pcd", ".npy")
 GEOMETRY_EXTS = tuple(dict.fromkeys(MESH_EXTS + POINT_EXTS))
 
-# Keys of the Lepard match export (data_formats.md section 3) plus the ones this project adds.
+# Keys of the Lepard match export (docs/DATA.md §D2) plus the ones this project adds.
 _CORR_KEYS = frozenset({"src_pcd", "tgt_pcd", "match", "conf", "src_idx", "tgt_idx"})
 
 
@@ -301,7 +301,7 @@ def _meta_value(key: str, value: Any) -> Optional[np.ndarray]:
 
 
 def write_correspondences(path: str | os.PathLike, corr: Correspondences, **meta: Any) -> Path:
-    """Write correspondences as ``.npz`` in the Lepard match-export layout (data_formats.md §3).
+    """Write correspondences as ``.npz`` in the Lepard match-export layout (docs/DATA.md §D2).
 
     Keys:
         src_pcd: (1, K, 3) float32, the correspondence source points ``corr.src_points``.

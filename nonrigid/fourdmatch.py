@@ -1,10 +1,10 @@
 """The 4DMatch folder layout, pair discovery and the 4DMatch-F near-rigid filter.
 
-Layout (data_formats.md §1): ``<root>/split/{train, val, 4DMatch, 4DLoMatch}/<seq>/cam1_XXXX_cam2_YYYY.npz``
+Layout (docs/DATA.md §D1): ``<root>/split/{train, val, 4DMatch, 4DLoMatch}/<seq>/cam1_XXXX_cam2_YYYY.npz``
 (NDP's filtered download: ``4DMatch-F``, ``4DLoMatch-F``). A split is its folder; pair order is
 the sorted relative path, never the filesystem's order.
 
-4DMatch-F (ndp.md §7): the statistic, threshold and pair counts NDP used are unknown. The filter
+4DMatch-F (docs/NDP.md §N7): the statistic, threshold and pair counts NDP used are unknown. The filter
 here fits the best rigid motion (Kabsch) to the ground-truth motion s → R(s + s2t_flow) + t and
 keeps a pair when a statistic of the residuals is at least ``threshold``; an explicit manifest of
 pair names (e.g. generated from the released -F folders) overrides it.

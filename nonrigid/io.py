@@ -278,7 +278,7 @@ def _npz_array(path: Path, data, key: str, shape: tuple | None = None) -> np.nda
 def load_4dmatch_npz(
     path: str | os.PathLike, max_points: int | None = 30000, seed: int = 0, name: str | None = None
 ) -> PointCloudPair:
-    """Read a 4DMatch pair (keys in data_formats.md) with the relation R·(s_pc + s2t_flow) + t ≈ t_pc.
+    """Read a 4DMatch pair (keys in docs/DATA.md §D1) with the relation R·(s_pc + s2t_flow) + t ≈ t_pc.
 
     Clouds above ``max_points`` are randomly subsampled, seeded from the pair's name; the
     source's ``s2t_flow`` uses the same indices (the reference forgets it), ``correspondences``
@@ -422,7 +422,7 @@ def save_4dmatch_npz(
 
 
 def read_lepard_matches(path: str | os.PathLike, like: torch.Tensor | None = None) -> Correspondences:
-    """Read a Lepard match export (data_formats.md §3) as correspondences between coarse nodes.
+    """Read a Lepard match export (docs/DATA.md §D2) as correspondences between coarse nodes.
 
     Landmarks are ``src_pcd[0][match[:, 1]]`` → ``tgt_pcd[0][match[:, 2]]``. ``src_idx``/``tgt_idx``
     index the coarse nodes here; the matcher plugin maps them to a pair's input points. The

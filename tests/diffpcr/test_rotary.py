@@ -11,7 +11,7 @@ from diffpcr.rotary import apply_rotary, check_rotary_dim, rotary_encoding, rota
 
 
 def slow_rotary(x, pos, voxel, base=10000.0):
-    """Channel-by-channel twin of diffpcr.md §4 for one point: x (d,), pos (3,)."""
+    """Channel-by-channel twin of docs/DIFFPCR.md §R4 for one point: x (d,), pos (3,)."""
     d = x.shape[0]
     block = d // 3
     out = x.clone()
