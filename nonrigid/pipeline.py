@@ -85,13 +85,13 @@ class IOConfig:
 @dataclass
 class EvalConfig:
     acc_strict: float = 0.025
-    """AccS threshold, metres and relative (OR), ndp.md §5."""
+    """AccS threshold, metres and relative (OR), docs/NDP.md §N5."""
     acc_relaxed: float = 0.05
     """AccR threshold, metres and relative (OR)."""
     outlier: float = 0.3
     """Outlier: relative error above this."""
     match_thresh: float = 0.04
-    """IR and NFMR success radius in metres (ndp.md §6)."""
+    """IR and NFMR success radius in metres (docs/NDP.md §N6)."""
     nfmr_radius: float = 0.1
     """NFMR interpolation: anchors beyond this count as 1e10 away."""
 

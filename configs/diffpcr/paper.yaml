@@ -1,5 +1,5 @@
 # Diff-PCR matcher, preset "paper": the 4DMatch values of the Diff-PCR paper and the official code
-# (docs/DIFFPCR.md; /work/shared/reference/diffpcr.md). It mirrors diffpcr.config.presets()["paper"] field by
+# (docs/DIFFPCR.md). It mirrors diffpcr.config.presets()["paper"] field by
 # field (tests/diffpcr/test_model.py keeps them equal); variants go through --set, e.g.
 #   nonrigid train --config configs/diffpcr/paper.yaml --data DIR --set train.epochs=40 --out RUN
 # backbone.neighbour_limits: null = calibrated once from the training data at the start of a fresh run and
