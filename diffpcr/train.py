@@ -284,7 +284,7 @@ def _run_config(cfg: Optional[DiffPCRConfig], opts: TrainOptions):
 
 def _calibrate_limits(cfg: DiffPCRConfig, train_root: Path, dist_info: DistInfo) -> None:
     """Set ``backbone.neighbour_limits`` once, on rank 0, from the unaugmented training pairs in name order
-    (diffpcr.md §2), and share them with the other ranks."""
+    (§R2), and share them with the other ranks."""
     limits = None
     if dist_info.main:
         pairs = FourDMatchPairs(train_root, cfg, augment=False, seed=cfg.train.seed)
