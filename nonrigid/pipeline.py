@@ -294,7 +294,8 @@ def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspond
 
     Returns ``{EPE, AccS, AccR, Outlier, vis: {...} | None, occ: {...} | None, IR, NFMR,
     num_correspondences}`` with EPE in metres and the rest in percent; IR/NFMR are None without
-    correspondences.
+    correspondences. AccS / AccR / Outlier use ``cfg``'s ``acc_strict`` / ``acc_relaxed`` / ``outlier``
+    (the defaults are the paper's 0.025 / 0.05 / 0.3).
     """
     from .metrics import registration_metrics
 
@@ -302,7 +303,8 @@ def evaluate(pair: PointCloudPair, flow: torch.Tensor, corr: Optional[Correspond
     if not pair.has_gt:
         return None
     gt_flow = pair.gt_flow
-    sub = registration_metrics(flow, gt_flow, pair.vis_mask)  # full / vis / occ
+    sub = registration_metrics(flow, gt_flow, pair.vis_mask, strict=cfg.acc_strict, relaxed=cfg.acc_relaxed,
+                               outlier=cfg.outlier)  # full / vis / occ, with the configured thresholds
     out: dict = dict(sub["full"])
     out["vis"], out["occ"] = sub["vis"], sub["occ"]
     out.update(correspondence_metrics(pair, corr, cfg))

@@ -238,3 +238,70 @@ def test_run_pair_reproduces_its_row_of_eval(tmp_path, root):
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["seed"] == row["seed"] == pair_run_seed("seq/cam1_0000_cam2_0010.npz", 3)
     assert report["seed_derivation"]["pair_key"] == "seq/cam1_0000_cam2_0010.npz"
+
+
+# --------------------------------------------------------------- the thresholds are the config's
+
+
+def _flow_metrics_by_hand(path, flow, strict, relaxed, outlier) -> dict:
+    """AccS / AccR / Outlier of ``flow`` on a 4DMatch file, full set and visible subset, from the arrays alone."""
+    import numpy as np
+
+    with np.load(path) as d:
+        src = d["s_pc"].astype(np.float64)
+        gt = (src + d["s2t_flow"]) @ d["rot"].T + d["trans"].reshape(3) - src
+        vis = np.zeros(len(src), bool)
+        vis[d["correspondences"][:, 0]] = True
+    err = np.linalg.norm(flow.astype(np.float64) - gt, axis=1)
+    rel = err / (np.linalg.norm(gt, axis=1) + 1e-20)
+
+    def scores(m):
+        return {"EPE": err[m].mean(), "AccS": 100.0 * np.mean((err[m] < strict) | (rel[m] < strict)),
+                "AccR": 100.0 * np.mean((err[m] < relaxed) | (rel[m] < relaxed)),
+                "Outlier": 100.0 * np.mean(rel[m] > outlier)}
+
+    return {"full": scores(np.ones(len(src), bool)), "vis": scores(vis)}
+
+
+def test_eval_thresholds_come_from_the_config_and_default_to_the_papers(tmp_path):
+    """`--set eval.acc_strict=...` (and acc_relaxed, outlier) reach the metrics, in `run` and `eval`; the
+    defaults are the paper's 0.025 / 0.05 / 0.3, the thresholds of `flow_metrics` that were used before."""
+    import numpy as np
+    import torch
+
+    from nonrigid.cli import main
+    from nonrigid.metrics import registration_metrics
+
+    path = make_pair_npz(tmp_path / "data" / "seq" / "cam1_0000_cam2_0010.npz", n=300, seed=2, amplitude=0.12)
+    flags = ["--matcher", "gt", "--backend", "rigid", "--quiet"]
+    custom = ["--set", "eval.acc_strict=0.5", "--set", "eval.acc_relaxed=0.8", "--set", "eval.outlier=0.05"]
+    results = {}
+    for name, overrides in (("default", []), ("custom", custom)):
+        out = tmp_path / name
+        assert main(["run", "--pair", str(path), "--out", str(out), "--no-preview", *flags, *overrides]) == 0
+        results[name] = (json.loads((out / "metrics.json").read_text()), np.load(out / "flow.npy"))
+    for name, thresholds in (("default", (0.025, 0.05, 0.3)), ("custom", (0.5, 0.8, 0.05))):
+        metrics, flow = results[name]
+        expected = _flow_metrics_by_hand(path, flow, *thresholds)
+        for key in ("EPE", "AccS", "AccR", "Outlier"):
+            # percentages exactly (a flipped point is 1/300); EPE to float32 rounding
+            assert metrics[key] == pytest.approx(expected["full"][key], rel=1e-6, abs=1e-9), (name, key)
+            assert metrics["vis"][key] == pytest.approx(expected["vis"][key], rel=1e-6, abs=1e-9), (name, "vis", key)
+    default, custom_metrics = results["default"][0], results["custom"][0]
+    for key in ("AccS", "AccR", "Outlier"):  # the pair is one where every threshold matters
+        assert custom_metrics[key] != default[key], key
+    assert custom_metrics["EPE"] == default["EPE"]
+
+    # The default config gives exactly what flow_metrics' own defaults (the metrics before the fix) give.
+    metrics, flow = results["default"]
+    with np.load(path) as d:
+        src = d["s_pc"].astype(np.float64)
+        gt = (src + d["s2t_flow"]) @ d["rot"].T + d["trans"].reshape(3) - src
+    before = registration_metrics(torch.as_tensor(flow), torch.as_tensor(gt), None)["full"]
+    assert {k: metrics[k] for k in before} == pytest.approx(before, rel=1e-6, abs=1e-9)
+
+    # eval reads the same config fields: its row scores with the custom thresholds.
+    assert main(["eval", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "eval"), *flags, *custom]) == 0
+    (row,) = read_results(tmp_path / "eval" / "results.jsonl")
+    for key in ("AccS", "AccR", "Outlier"):
+        assert row[key] == pytest.approx(custom_metrics[key], abs=1e-9), key
