@@ -97,3 +97,97 @@ def kill_at_a_random_moment(proc: subprocess.Popen, log: Path, rng, max_rows: in
         proc.send_signal(signal.SIGKILL)
     proc.wait()
     return k
+
+
+# --------------------------------------------------------------------------------------------------- Diff-PCR
+# Builders shared by the diffpcr and benchmarks tests (plain functions; diffpcr is imported on first use, so the
+# nonrigid tests can import this module without it).
+
+TINY_D = 24
+"""Feature width of :func:`tiny_config`."""
+
+
+def tiny_config(limits=(6, 12, 22, 30), **sections):
+    """The small preset shrunk for tests: d = 24, 2 heads, 2 denoiser layers, first width 8 (same grids).
+
+    ``sections``: extra fields per config section, e.g. ``denoiser={"use_timestep": False}``.
+    """
+    from diffpcr.config import from_dict
+
+    values = {
+        "preset": "small",
+        "backbone": {"feature_dim": TINY_D, "first_feats": 8,
+                     "neighbour_limits": None if limits is None else list(limits)},
+        "transformer": {"feature_dim": TINY_D, "n_heads": 2},
+        "denoiser": {"feature_dim": TINY_D, "n_heads": 2, "n_layers": 2},
+    }
+    for key, extra in sections.items():
+        values.setdefault(key, {}).update(extra)
+    return from_dict(values)
+
+
+def tiny_model(cfg=None, seed: int = 0):
+    """An untrained DiffPCR of ``cfg`` (default :func:`tiny_config`), its weights drawn with ``seed``."""
+    import torch
+
+    from diffpcr.model import DiffPCR
+
+    torch.manual_seed(seed)
+    return DiffPCR(cfg or tiny_config())
+
+
+def pair_folder(root: Path, count: int = 1, n: int = 500, seed: int = 0) -> Path:
+    """``count`` 4DMatch-format sphere pairs under root/<shape>/ (a flat split folder)."""
+    for i in range(count):
+        make_pair_npz(root / f"shape{i % 2}" / f"cam1_{i:04d}_cam2_{i + 1:04d}.npz", n=n, seed=seed + i)
+    return root
+
+
+def sphere_clouds(n: int = 400, seed: int = 0):
+    """Two float32 sphere clouds (N, 3) torch tensors of the test pairs' size."""
+    import torch
+
+    rng = np.random.default_rng(seed)
+    return (torch.from_numpy(sphere_points(n, rng)).float(), torch.from_numpy(sphere_points(n, rng)).float())
+
+
+def make_coarse(ns=(20, 14), nt=(24, 18), d: int = TINY_D, seed: int = 0, dtype=None, spread: float = 0.3):
+    """A padded batch of random coarse nodes (``diffpcr.types.CoarseFeatures``); target = rotated source
+    (+ extra nodes), features shared up to a little noise. ``dtype`` defaults to float64."""
+    import torch
+
+    from diffpcr.types import CoarseFeatures
+    from nonrigid.ops import uniform_rotation
+
+    dtype = torch.float64 if dtype is None else dtype
+    gen = torch.Generator().manual_seed(seed)
+    b, n, m = len(ns), max(ns), max(nt)
+    sp = torch.zeros(b, n, 3, dtype=dtype)
+    tp = torch.zeros(b, m, 3, dtype=dtype)
+    sf = torch.zeros(b, n, d, dtype=dtype)
+    tf = torch.zeros(b, m, d, dtype=dtype)
+    sm = torch.zeros(b, n, dtype=torch.bool)
+    tm = torch.zeros(b, m, dtype=torch.bool)
+    for i in range(b):
+        s = torch.randn(ns[i], 3, generator=gen, dtype=dtype) * spread
+        f = torch.randn(ns[i], d, generator=gen, dtype=dtype)
+        rot = uniform_rotation(gen, dtype=dtype)
+        k = min(ns[i], nt[i])
+        t = torch.randn(nt[i], 3, generator=gen, dtype=dtype) * spread
+        t[:k] = s[:k] @ rot.T + 0.1
+        g = torch.randn(nt[i], d, generator=gen, dtype=dtype)
+        g[:k] = f[:k] + 0.1 * torch.randn(k, d, generator=gen, dtype=dtype)
+        sp[i, : ns[i]], tp[i, : nt[i]], sf[i, : ns[i]], tf[i, : nt[i]] = s, t, f, g
+        sm[i, : ns[i]], tm[i, : nt[i]] = True, True
+    lengths = torch.tensor([1000] * b)
+    return CoarseFeatures(sp, tp, sf, tf, sm, tm, lengths, lengths)
+
+
+def crop(coarse, i: int):
+    """Element ``i`` of a padded ``CoarseFeatures`` batch, alone and without its padding."""
+    from diffpcr.types import CoarseFeatures
+
+    n, m = int(coarse.src_mask[i].sum()), int(coarse.tgt_mask[i].sum())
+    return CoarseFeatures(coarse.src_points[i:i + 1, :n], coarse.tgt_points[i:i + 1, :m], coarse.src_feats[i:i + 1, :n],
+                          coarse.tgt_feats[i:i + 1, :m], coarse.src_mask[i:i + 1, :n], coarse.tgt_mask[i:i + 1, :m],
+                          coarse.src_input_lengths[i:i + 1], coarse.tgt_input_lengths[i:i + 1])

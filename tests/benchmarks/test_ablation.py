@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from benchmarks.ablation import SETTINGS, main, select_test_pairs
 from diffpcr.model import save_checkpoint
-from tests.diffpcr.test_model import tiny_config, tiny_model
-from tests.helpers import make_pair_npz
+from tests.helpers import make_pair_npz, tiny_config, tiny_model
 
 
 def test_ablation_table_compares_two_checkpoints_on_filtered_test_pairs(tmp_path, capsys):

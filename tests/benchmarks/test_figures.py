@@ -15,8 +15,7 @@ from diffpcr.model import match_pair
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
 from nonrigid.metrics import coarse_gt_target, inlier_ratio
-from tests.diffpcr.test_model import tiny_model
-from tests.helpers import make_pair_npz
+from tests.helpers import make_pair_npz, tiny_model
 
 PANEL = (160, 120)
 

@@ -2,13 +2,12 @@
 
 import pytest
 
-from tests.diffpcr.test_model import tiny_model
+from tests.helpers import sphere_clouds, tiny_model
 
 
 
 def test_time_model_reports_every_field_and_the_ratio():
     from benchmarks.matcher import time_model
-    from tests.diffpcr.test_model import sphere_clouds
 
     src, tgt = sphere_clouds()
     out = time_model(tiny_model(), src, tgt, repeats=1, steps=2)

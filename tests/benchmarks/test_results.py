@@ -22,8 +22,7 @@ from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
 from nonrigid.registry import build_matcher
-from tests.diffpcr.test_model import tiny_config, tiny_model
-from tests.helpers import make_pair_npz
+from tests.helpers import make_pair_npz, tiny_config, tiny_model
 
 # NDP shrunk to one level and two iterations: the page's plumbing is under test here, not NDP.
 TINY_NDP = ["--set", "backend.levels=1", "--set", "backend.max_iters=2"]

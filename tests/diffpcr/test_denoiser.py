@@ -10,7 +10,7 @@ from diffpcr.denoiser import Denoiser, DenoiserOutput, timestep_embedding
 from diffpcr.rotary import rotary_encoding
 from diffpcr.sinkhorn import log_sinkhorn
 from diffpcr.soft_procrustes import soft_procrustes
-from tests.diffpcr.test_lepard import crop, make_coarse
+from tests.helpers import crop, make_coarse
 
 D = 24
 

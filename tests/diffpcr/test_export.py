@@ -8,7 +8,7 @@ import pytest
 from diffpcr.export import export_weights, main, sha256
 from diffpcr.model import load_checkpoint, load_model, save_checkpoint
 from nonrigid.errors import InputError
-from tests.diffpcr.test_model import tiny_model
+from tests.helpers import tiny_model
 
 
 @pytest.fixture()

@@ -7,45 +7,12 @@ import torch
 import yaml
 
 from nonrigid.errors import InputError
-from nonrigid.ops import uniform_rotation
 from diffpcr.config import (DiffPCRConfig, TransformerConfig, from_dict, presets, to_dict, with_compat_official)
 from diffpcr.denoiser import Denoiser
 from diffpcr.lepard import InitialMatch, LepardHead
-from diffpcr.types import CoarseFeatures
+from tests.helpers import crop, make_coarse
 
 D = 24
-
-
-def make_coarse(ns=(20, 14), nt=(24, 18), d=D, seed=0, dtype=torch.float64, spread=0.3):
-    """A padded batch of random coarse nodes; target = rotated source (+ extra nodes), features shared."""
-    gen = torch.Generator().manual_seed(seed)
-    b, n, m = len(ns), max(ns), max(nt)
-    sp = torch.zeros(b, n, 3, dtype=dtype)
-    tp = torch.zeros(b, m, 3, dtype=dtype)
-    sf = torch.zeros(b, n, d, dtype=dtype)
-    tf = torch.zeros(b, m, d, dtype=dtype)
-    sm = torch.zeros(b, n, dtype=torch.bool)
-    tm = torch.zeros(b, m, dtype=torch.bool)
-    for i in range(b):
-        s = torch.randn(ns[i], 3, generator=gen, dtype=dtype) * spread
-        f = torch.randn(ns[i], d, generator=gen, dtype=dtype)
-        rot = uniform_rotation(gen, dtype=dtype)
-        k = min(ns[i], nt[i])
-        t = torch.randn(nt[i], 3, generator=gen, dtype=dtype) * spread
-        t[:k] = s[:k] @ rot.T + 0.1
-        g = torch.randn(nt[i], d, generator=gen, dtype=dtype)
-        g[:k] = f[:k] + 0.1 * torch.randn(k, d, generator=gen, dtype=dtype)
-        sp[i, : ns[i]], tp[i, : nt[i]], sf[i, : ns[i]], tf[i, : nt[i]] = s, t, f, g
-        sm[i, : ns[i]], tm[i, : nt[i]] = True, True
-    lengths = torch.tensor([1000] * b)
-    return CoarseFeatures(sp, tp, sf, tf, sm, tm, lengths, lengths)
-
-
-def crop(coarse: CoarseFeatures, i: int) -> CoarseFeatures:
-    n, m = int(coarse.src_mask[i].sum()), int(coarse.tgt_mask[i].sum())
-    return CoarseFeatures(coarse.src_points[i:i + 1, :n], coarse.tgt_points[i:i + 1, :m], coarse.src_feats[i:i + 1, :n],
-                          coarse.tgt_feats[i:i + 1, :m], coarse.src_mask[i:i + 1, :n], coarse.tgt_mask[i:i + 1, :m],
-                          coarse.src_input_lengths[i:i + 1], coarse.tgt_input_lengths[i:i + 1])
 
 
 def head(**kw):

@@ -15,8 +15,7 @@ from nonrigid.cli import main as cli_main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
 from nonrigid.registry import build_matcher
-from tests.diffpcr.test_model import tiny_model
-from tests.helpers import make_pair_npz
+from tests.helpers import make_pair_npz, tiny_model
 
 
 @pytest.fixture(scope="module")

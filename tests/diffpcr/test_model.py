@@ -16,46 +16,9 @@ from diffpcr.gt import coarse_gt_matrix
 from diffpcr.model import (DiffPCR, architecture_differences, extract_correspondences, load_checkpoint, load_model,
                            match_pair, needs_find_unused_parameters, save_checkpoint)
 from nonrigid.errors import InputError
-from tests.helpers import make_pair_npz
+from tests.helpers import make_pair_npz, pair_folder, tiny_config, tiny_model
 
 REPO = Path(__file__).resolve().parents[2]
-TINY_D = 24
-
-
-def tiny_config(limits=(6, 12, 22, 30), **sections) -> DiffPCRConfig:
-    """The small preset shrunk for tests: d = 24, 2 heads, 2 denoiser layers, first width 8 (same grids)."""
-    values = {
-        "preset": "small",
-        "backbone": {"feature_dim": TINY_D, "first_feats": 8,
-                     "neighbour_limits": None if limits is None else list(limits)},
-        "transformer": {"feature_dim": TINY_D, "n_heads": 2},
-        "denoiser": {"feature_dim": TINY_D, "n_heads": 2, "n_layers": 2},
-    }
-    for key, extra in sections.items():
-        values.setdefault(key, {}).update(extra)
-    return from_dict(values)
-
-
-def pair_folder(root: Path, count: int = 1, n: int = 500, seed: int = 0) -> Path:
-    """``count`` 4DMatch-format sphere pairs under root/<shape>/ (a flat split folder)."""
-    for i in range(count):
-        make_pair_npz(root / f"shape{i % 2}" / f"cam1_{i:04d}_cam2_{i + 1:04d}.npz", n=n, seed=seed + i)
-    return root
-
-
-def sphere_clouds(n: int = 400, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Two float32 sphere clouds (N, 3) of the test pairs' size."""
-    import numpy as np
-
-    from tests.helpers import sphere_points
-
-    rng = np.random.default_rng(seed)
-    return (torch.from_numpy(sphere_points(n, rng)).float(), torch.from_numpy(sphere_points(n, rng)).float())
-
-
-def tiny_model(cfg: DiffPCRConfig | None = None, seed: int = 0) -> DiffPCR:
-    torch.manual_seed(seed)
-    return DiffPCR(cfg or tiny_config())
 
 
 @pytest.fixture(scope="module")

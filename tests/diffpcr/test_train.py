@@ -21,7 +21,7 @@ from diffpcr.train import TrainOptions, build_optimizer, build_scheduler, train
 from nonrigid.cli import main as cli_main
 from nonrigid.errors import InputError
 from nonrigid.ops import uniform_euler_rotation
-from tests.diffpcr.test_model import TINY_D, pair_folder, tiny_config
+from tests.helpers import TINY_D, pair_folder, tiny_config
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_SETS = [
