@@ -236,7 +236,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def check_criteria(summary: dict) -> list[dict]:
-    """The issue's acceptance checks on one set's summary: a list of {check, value, limit, ok}."""
+    """The acceptance checks of the contamination benchmark on one set's summary: a list of {check, value, limit, ok}."""
     checks = []
     chamfer = summary["chamfer"]["EPE"]
     f0 = summary["uniform"]["0"]
@@ -325,7 +325,7 @@ def render(results: dict) -> str:
                 lines.append(f"| {label} | {fraction:g} | {_fmt(d['EPE'], 1000)} | {_fmt(d['AccR'])} | "
                              f"{_fmt(d['kept'], digits=0)} | {d['fallbacks']} | {_fmt(n['EPE'], 1000)} | "
                              f"{_fmt(n['AccR'])} | {_fmt(lnd['EPE'], 1000)} | {_fmt(lnd['AccR'])} |")
-        lines += ["", "Checks (the issue's criteria):", ""]
+        lines += ["", "Checks (acceptance criteria):", ""]
         for check in section["checks"]:
             mark = "pass" if check["ok"] else "**FAIL**"
             lines.append(f"- {mark}: {check['check']} ({check['value'] * 1000:.1f} mm vs {check['limit'] * 1000:.1f} mm)")

@@ -39,7 +39,7 @@ _MOOSE = Path("moose_4dmatch_depth") / "landmark" / "moose_match_pred.npz"
 _SHEET_SIDE = 1.6
 _SHEET_POINTS = 20000
 _STEPS_TIMED = 3
-_TARGET_RATIO = 0.5  # the brief: one reverse step costs at most half of backbone + initial matcher
+_TARGET_RATIO = 0.5  # the target: one reverse step costs at most half of backbone + initial matcher
 
 
 def procedural_pair(num_points: int = _SHEET_POINTS, side: float = _SHEET_SIDE, seed: int = 0

@@ -5,7 +5,7 @@ exact ground truth through the shared triangles' barycentric coordinates); witho
 synthetic smooth deformation of a sampled sphere. 1 000 ground-truth matches, half of them given uniformly
 drawn wrong targets. ``pruner.seconds_per_pair`` is the median over repeats of the default pruner's
 ``prune``; ``pruner.ndp_seconds`` the default back-end's fit on the pruned matches (median over seeds);
-``pruner.ratio`` their quotient (the issue's bound: at most 0.1).
+``pruner.ratio`` their quotient (the target: at most 0.1).
 """
 
 from __future__ import annotations

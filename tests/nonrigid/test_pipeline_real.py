@@ -12,7 +12,7 @@ from nonrigid.metrics import chamfer_l1
 
 @pytest.mark.slow
 def test_cactus_exact_matches_reach_lndp_precision_with_the_default_backend(testdata, tmp_path):
-    """Issue 9: exact matches through the default pruner + back-end reach LNDP precision (median over seeds <= 1.5 mm)."""
+    """Exact matches through the default pruner + back-end reach LNDP precision (median over seeds <= 1.5 mm)."""
     epes = []
     for seed in (0, 1, 2):
         out = tmp_path / f"gt{seed}"

@@ -91,7 +91,7 @@ def test_truncated_ascii_ply_is_refused_not_shortened(tmp_path):
 
 @pytest.mark.parametrize("encoding", ["ascii", "binary"])
 def test_first_half_of_cactus5_is_refused(tmp_path, testdata, encoding):
-    """The issue's case: trimesh reads the first half of cactus5.ply with 14 of its 10518 faces, silently."""
+    """The failing case: trimesh reads the first half of cactus5.ply with 14 of its 10518 faces, silently."""
     mesh = trimesh.load(testdata / "cactus" / "cactus5.ply", process=False)
     data = trimesh.exchange.ply.export_ply(mesh, encoding=encoding)
     (tmp_path / "half.ply").write_bytes(data[: len(data) // 2])

@@ -1,4 +1,4 @@
-"""Hostile files, degenerate geometry, non-finite stages, and two commands on one --out (issue 10).
+"""Hostile files, degenerate geometry, non-finite stages, and two commands on one --out.
 
 Each case was a failure before: exit 0 with part of a mesh gone, ``internal error`` (exit 1), a raw
 Python warning with a source line, or two evals writing 8 rows for 4 pairs.
@@ -46,7 +46,7 @@ def target(tmp_path) -> Path:
     return cloud(tmp_path, "tgt.npy", sphere_points(200, np.random.default_rng(1)))
 
 
-# ------------------------------------------------------------------------------------- the issue's five cases
+# -------------------------------------------------------------------------------------------- the five cases
 
 
 def test_truncated_binary_cactus_is_exit_2(tmp_path, testdata, target):
