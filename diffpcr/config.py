@@ -83,7 +83,6 @@ class BackboneConfig:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Everything below is owned by diffpcr-core; the backbone helper edits only the BackboneConfig body above.
 
 
 def _lepard_layers() -> list[str]:
