@@ -11,6 +11,7 @@ import shutil
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -28,14 +29,41 @@ from tests.helpers import make_pair_npz, tiny_config, tiny_model
 TINY_NDP = ["--set", "backend.levels=1", "--set", "backend.max_iters=2"]
 
 
+def offscreen_rendering() -> tuple[bool, str]:
+    """Whether VTK can render off screen on this machine (decided once, before and apart from the page's code):
+    (True, the render window class) or (False, why not)."""
+    from nonrigid.viz import check_offscreen_rendering
+
+    try:
+        return True, check_offscreen_rendering()
+    except RuntimeError as exc:
+        return False, str(exc)
+
+
+def assert_png_with_content(path: Path, size: tuple[int, int] | None = None) -> None:
+    """``path`` is a readable PNG image (of ``size`` = (width, height) when given) that is not one flat colour."""
+    from PIL import Image
+
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    with Image.open(path) as image:
+        image.verify()
+    with Image.open(path) as image:
+        assert image.format == "PNG"
+        if size is not None:
+            assert image.size == size, (image.size, size)
+        pixels = np.asarray(image.convert("RGB")).reshape(-1, 3)
+    assert len(np.unique(pixels, axis=0)) > 10, f"{path} is blank"
+
+
 @pytest.fixture(scope="module", autouse=True)
 def light_plugins():
-    """Keep the CPU cost small: one torch thread, a short CPD fit in the CPD row, and a stand-in for the pyvista
-    rendering of the sampling-steps figure (benchmarks.figures is tested on its own); the stand-in counts its calls."""
+    """Keep the CPU cost small: one torch thread and a short CPD fit in the CPD row. The sampling-steps figure is
+    the real one (benchmarks.figures.render_sampling_steps), wrapped to count its calls (the list yielded)."""
     import benchmarks.figures as figures
     import benchmarks.results as results_module
 
     real_specs = results_module.pipeline_row_specs
+    real_render = figures.render_sampling_steps
     calls = []
 
     def short_cpd(*args, **kwargs):
@@ -43,16 +71,15 @@ def light_plugins():
         return [dataclasses.replace(s, backend={**s.backend, "max_iterations": 5, "rigid_iterations": 5})
                 if s.backend["name"] == "cpd" else s for s in specs]
 
-    def fake_render(model, pair, out, *, steps=20, show=(0, 5, 10, 15, 20), seed=0, **kwargs):
+    def counted_render(model, pair, out, **kwargs):
         calls.append(pair.name)
-        Path(out).write_bytes(b"png")
-        return {"steps": list(show), "IR": [0.0] * len(show), "num": [0] * len(show)}
+        return real_render(model, pair, out, **kwargs)
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(results_module, "pipeline_row_specs", short_cpd)
-        mp.setattr(figures, "render_sampling_steps", fake_render)
+        mp.setattr(figures, "render_sampling_steps", counted_render)
         yield calls
     torch.set_num_threads(threads)
 
@@ -135,8 +162,15 @@ def test_every_setting_has_a_row_per_pair_with_finite_metrics(page):
             assert all(math.isfinite(subset[k]) for k in ("EPE", "AccS", "AccR", "Outlier"))
     assert pipeline["summary"]["none+ndp"]["IR"] is None  # no correspondences, no IR
     assert pipeline["summary"]["gt+ndp"]["IR"] == pytest.approx(100.0)
+    # CPD (nonrigid.cpd, numpy only) runs wherever the package does: its row is measured, never "not available"
     cpd = pipeline["summary"]["cpd"]
-    assert cpd["pairs"] == 2 or "not available" in cpd.get("unavailable", "")
+    assert "unavailable" not in cpd, cpd
+    assert cpd["pairs"] == 2 and cpd["failed"] == 0, cpd
+    for subset in (cpd, cpd["vis"], cpd["occ"]):
+        assert all(math.isfinite(subset[k]) for k in ("EPE", "AccS", "AccR", "Outlier")), cpd
+    assert cpd["seconds"] > 0
+    line = next(ln for ln in page["text"].splitlines() if ln.startswith(f"| {pipeline['labels']['cpd']} |"))
+    assert "not available" not in line and line.endswith("| 2 |"), line
 
 
 def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
@@ -166,7 +200,8 @@ def test_rerun_with_the_same_cache_computes_nothing(page, inputs, monkeypatch, t
     out = page["out"]  # the figure is reused only where its picture still is
     renders = len(light_plugins)
     assert main(page_args(inputs, out, page["cache"])) == 0
-    assert len(light_plugins) == renders
+    # a rendered figure is cached; one that could not be rendered is tried again
+    assert len(light_plugins) == renders + (0 if offscreen_rendering()[0] else 1)
     again = json.loads((out / "results.json").read_text())
     assert again["cache"]["computed"] == 0 and again["cache"]["reused"] >= page["results"]["cache"]["computed"]
     first, second = page["results"]["sections"]["4dmatch"], again["sections"]["4dmatch"]
@@ -185,20 +220,54 @@ def test_sections_option_keeps_the_other_sections(page, inputs, monkeypatch, tmp
     assert again["command"] == page["results"]["command"]
 
 
-def test_figures_are_written_or_explained(page, light_plugins):
+def test_the_steps_plot_is_a_picture_of_the_eta_0_rows(page):
+    """matplotlib (Agg, no display) is a dependency: the plot is always made."""
+    fig = page["results"]["figures"]["steps"]
+    assert fig["status"] == "ok", fig
+    assert_png_with_content(page["out"] / "img" / "results_steps.png")
+    assert f"![metric vs steps]({fig['file']})" in page["text"] and fig["file"] == "img/results_steps.png"
+    # Gaussian start with oneshot at 0, and the backbone start, η = 0 both
+    assert sorted(r["steps"] for r in fig["rows"] if r["dataset"] == "4dmatch") == [0, 1, 2, REFERENCE_STEPS]
+    assert sorted(r["steps"] for r in fig["rows"] if r["dataset"] == "4dmatch, backbone init") == [1, 2, 20]
+    assert {r["dataset"] for r in fig["rows"]} == {"4dmatch", "4dmatch, backbone init"}
+
+
+def test_the_sampling_figure_is_rendered_where_vtk_can_render_and_explained_where_not(page, light_plugins):
     assert light_plugins[:1] == ["shape0/cam1_0000_cam2_0001.npz"]  # the first 4dmatch pair
-    figures = page["results"]["figures"]
-    for key, name in (("steps", "results_steps.png"), ("sampling_steps", "results_sampling_steps.png")):
-        fig = figures[key]
-        if fig["status"] == "ok":
-            assert (page["out"] / "img" / name).is_file()
-            assert f"]({fig['file']})" in page["text"]
-        else:
-            assert fig["reason"] and "skipped" in page["text"]
-    steps_rows = figures["steps"].get("rows") or []
-    if steps_rows:  # Gaussian start with oneshot at 0, and the backbone start, η = 0 both
-        assert sorted(r["steps"] for r in steps_rows if r["dataset"] == "4dmatch") == [0, 1, 2, REFERENCE_STEPS]
-        assert sorted(r["steps"] for r in steps_rows if r["dataset"] == "4dmatch, backbone init") == [1, 2, 20]
+    fig = page["results"]["figures"]["sampling_steps"]
+    image = page["out"] / "img" / "results_sampling_steps.png"
+    available, why = offscreen_rendering()
+    if available:  # five panels of 480 x 320 (show = 0, 5, 10, 15, 20)
+        assert fig["status"] == "ok", fig
+        assert fig["file"] == "img/results_sampling_steps.png" and fig["pair"] == light_plugins[0]
+        assert_png_with_content(image, size=(5 * 480, 320))
+        assert f"![sampling steps]({fig['file']})" in page["text"]
+        assert fig["stats"]["steps"] == [0, 5, 10, 15, 20] and len(fig["stats"]["IR"]) == 5
+    else:
+        assert fig["status"] == "skipped" and why in fig["reason"], fig
+        assert f"Sampling-steps figure skipped: {fig['reason']}." in page["text"]
+        assert not image.exists()
+
+
+def test_without_off_screen_rendering_the_page_says_why(page, inputs, monkeypatch, tmp_path, light_plugins):
+    """Whatever this machine can do: a VTK that cannot render gives a page that names the reason, no picture."""
+    import benchmarks.figures as figures
+
+    def cannot_render(timeout: float = 120.0) -> str:
+        raise RuntimeError("off-screen rendering is unavailable (test: no OpenGL context)")
+
+    monkeypatch.setattr(figures, "check_offscreen_rendering", cannot_render)
+    out = tmp_path / "docs"  # no picture there yet: the figure is attempted again
+    renders = len(light_plugins)
+    assert main(page_args(inputs, out, page["cache"])) == 0
+    assert len(light_plugins) == renders + 1
+    results = json.loads((out / "results.json").read_text())
+    fig = results["figures"]["sampling_steps"]
+    assert fig == {"status": "skipped",
+                   "reason": "not rendered (off-screen rendering is unavailable (test: no OpenGL context))"}
+    assert f"Sampling-steps figure skipped: {fig['reason']}." in (out / "RESULTS.md").read_text()
+    assert not (out / "img" / "results_sampling_steps.png").exists()
+    assert results["figures"]["steps"]["status"] == "ok"  # the matplotlib plot does not need VTK
 
 
 def test_bad_usage_exits_2(inputs, tmp_path, capsys, monkeypatch):
@@ -223,7 +292,7 @@ def test_bad_usage_exits_2(inputs, tmp_path, capsys, monkeypatch):
 
 
 def test_cactus_pose_pairs_are_fixed_and_valid():
-    assert cactus_pose_pairs(1) == [(5, 13)]
+    assert cactus_pose_pairs(1) == [(0, 4)]  # the tuning pair 5 -> 13 is not reported (test_honesty.py)
     pairs = cactus_pose_pairs(len(CACTUS_POSE_PAIRS))
     assert len(set(pairs)) == len(pairs) and all(0 <= a < 19 and 0 <= b < 19 and a != b for a, b in pairs)
     with pytest.raises(InputError):
