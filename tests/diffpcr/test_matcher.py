@@ -31,7 +31,11 @@ def pair_path(tmp_path_factory):
 def check_valid(corr, pair, threshold):
     k = len(corr)
     assert k > 0
+    assert corr.src_idx.shape == (k,) and corr.tgt_idx.shape == (k,) and corr.confidence.shape == (k,)
+    assert corr.src_points.shape == (k, 3) and corr.tgt_points.shape == (k, 3)
     assert corr.src_idx.dtype == torch.long and corr.tgt_idx.dtype == torch.long
+    for values in (corr.src_points, corr.tgt_points, corr.confidence):
+        assert bool(torch.isfinite(values).all())
     assert 0 <= int(corr.src_idx.min()) and int(corr.src_idx.max()) < pair.src.shape[0]
     assert 0 <= int(corr.tgt_idx.min()) and int(corr.tgt_idx.max()) < pair.tgt.shape[0]
     assert torch.all(corr.confidence > threshold) and torch.all(corr.confidence <= 1)
@@ -66,9 +70,65 @@ def test_sampler_options_change_the_result(weights, pair_path):
     c = build_matcher("diffpcr", base | {"eta": 1.0}).match(pair)
     assert b.meta["init"] == "backbone" and c.meta["eta"] == 1.0
     assert not torch.equal(a.confidence, b.confidence) or not torch.equal(a.src_idx, b.src_idx)
-    assert len(c) > 0
+    check_valid(c, pair, 0.0)  # what η = 1 does is checked below
     strict = build_matcher("diffpcr", base | {"threshold": 0.9, "mutual": False}).match(pair)
     assert torch.all(strict.confidence > 0.9)
+
+
+def _backbone_run(weights, pair, eta, seed):
+    """The whole matrix Ê_0 (every entry kept, row-major) from the backbone start (E^T = the Lepard matrix, so no
+    random draw for it)."""
+    options = {"weights": str(weights), "steps": 3, "init": "backbone", "eta": eta, "threshold": -1e9,
+               "mutual": False}
+    return build_matcher("diffpcr", options, seed=seed).match(pair)
+
+
+def test_eta_0_is_deterministic_and_eta_1_draws_noise_from_the_seed(weights, pair_path):
+    """η scales DDIM's σ_t: at η = 0 the chain from the backbone matrix draws nothing, so the seed cannot change its
+    result; at η = 1 each step but the last adds σ_t z, z drawn from the seeded generator."""
+    pair = load_4dmatch_npz(pair_path)
+    assert pair.src.shape[0] <= build_matcher("diffpcr", {"weights": str(weights)}).max_points  # no subsampling
+    zero = [_backbone_run(weights, pair, 0.0, seed) for seed in (1, 2)]
+    one = [_backbone_run(weights, pair, 1.0, seed) for seed in (1, 2, 1)]
+    for corr in zero + one:
+        assert len(corr) == corr.meta["num_superpoints"]["src"] * corr.meta["num_superpoints"]["tgt"]
+    assert torch.equal(zero[0].confidence, zero[1].confidence) and torch.equal(zero[0].tgt_idx, zero[1].tgt_idx)
+    assert torch.equal(one[0].confidence, one[2].confidence)  # seeded: the same seed, the same draws
+    assert not torch.allclose(one[0].confidence, one[1].confidence, rtol=0, atol=1e-6)
+    assert not torch.allclose(one[0].confidence, zero[0].confidence, rtol=0, atol=1e-6)
+
+
+def test_eta_1_is_ancestral_ddpm_sampling(weights, pair_path):
+    """With η = 1 each DDIM update is a draw from DDPM's posterior q(E^s | E^t, Ê_0) (s < t, the skipped chain's
+    α = ᾱ_t / ᾱ_s): mean (√ᾱ_s (1 − α) Ê_0 + √α (1 − ᾱ_s) E^t) / (1 − ᾱ_t), variance (1 − ᾱ_s) (1 − α) / (1 − ᾱ_t).
+    A chain written in that form, with the matcher's generator, must give the matcher's matrix."""
+    from diffpcr.diffusion import timestep_pairs
+    from diffpcr.model import encode_pair, extract_correspondences, inference
+    from nonrigid.io import pair_seed
+
+    pair = load_4dmatch_npz(pair_path)
+    matcher = build_matcher("diffpcr", {"weights": str(weights), "steps": 3, "init": "backbone", "eta": 1.0,
+                                        "threshold": -1e9, "mutual": False}, seed=1)
+    got = matcher.match(pair)
+    model = matcher.model
+    coarse, gen = encode_pair(model, pair, matcher.max_points, pair_seed(pair.name, 1))
+    abar = model.schedule.alphas_cumprod.double()
+    with inference(model):
+        x = model.lepard(coarse).matrix.double()
+        chain = timestep_pairs(3, model.schedule.num_steps, None)
+        for i, (t, s) in enumerate(chain):
+            e0 = model.denoiser(x.float(), torch.full((1,), t, dtype=torch.long), coarse).e0_hat.double()
+            if i == len(chain) - 1:
+                break  # the matrix is this last Ê_0
+            alpha = abar[t] / abar[s]
+            mean = (abar[s].sqrt() * (1 - alpha) * e0 + alpha.sqrt() * (1 - abar[s]) * x) / (1 - abar[t])
+            std = ((1 - abar[s]) * (1 - alpha) / (1 - abar[t])).sqrt()
+            x = mean + std * torch.randn(x.shape, generator=gen, dtype=torch.float32).double()
+    n, m = got.meta["num_superpoints"]["src"], got.meta["num_superpoints"]["tgt"]
+    want = extract_correspondences(e0[0, :n, :m].float(), coarse.src_points[0, :n], coarse.tgt_points[0, :m],
+                                   pair.src, pair.tgt, -1e9, False)
+    assert torch.equal(got.src_idx, want.src_idx) and torch.equal(got.tgt_idx, want.tgt_idx)
+    torch.testing.assert_close(got.confidence, want.confidence, rtol=0, atol=1e-6)  # they are ~1e-2
 
 
 def test_every_sampler_field_is_a_diffpcr_option(weights):
@@ -109,12 +169,29 @@ def test_no_shipped_weights_asks_for_matcher_weights(monkeypatch, tmp_path):
 
 
 def test_shipped_weights_load_and_match():
-    """The package ships weights (diffpcr/weights/diffpcr_small.pt): the default matcher builds from them."""
+    """The package ships weights (diffpcr/weights/diffpcr_small.pt): the default matcher builds from them and
+    matches the bundled demo pair (4000 / 3619 points) with valid, mostly correct correspondences."""
+    from nonrigid.demo import demo_pair_path
+    from nonrigid.metrics import coarse_gt_target, inlier_ratio
+
     if not SHIPPED_WEIGHTS.is_file():
         pytest.skip("no shipped weights in this checkout")
-    matcher = build_matcher("diffpcr", {})
+    matcher = build_matcher("diffpcr", {}, seed=0)
     assert matcher.weights == SHIPPED_WEIGHTS and matcher.model.cfg.preset == "small"
     assert SHIPPED_WEIGHTS.stat().st_size < 20e6
+    pair = load_4dmatch_npz(demo_pair_path())
+    corr = matcher.match(pair)
+    check_valid(corr, pair, matcher.threshold)
+    assert corr.meta["matcher"] == "diffpcr" and corr.meta["steps"] == matcher.sampler.steps
+    assert corr.meta["weights"] == str(SHIPPED_WEIGHTS)
+    # mutual matches: no source or target superpoint twice
+    assert len(torch.unique(corr.src_points, dim=0)) == len(corr) == len(torch.unique(corr.tgt_points, dim=0))
+    # trained, not random: a random pairing of these superpoints is right about 1 % of the time
+    rot, trans = pair.gt_rigid()
+    gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
+    assert inlier_ratio(corr.src_points, corr.tgt_points, gt_tgt, thresh=0.04) > 15.0
+    shuffled = corr.tgt_points[torch.randperm(len(corr), generator=torch.Generator().manual_seed(0))]
+    assert inlier_ratio(corr.src_points, shuffled, gt_tgt, thresh=0.04) < 10.0
 
 
 def test_run_command_end_to_end_with_the_diffpcr_matcher(weights, pair_path, tmp_path):
