@@ -356,8 +356,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
-        if debug:
-            raise
+        if debug:  # the traceback too, but bad input keeps its exit code
+            import traceback
+
+            traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except NumericalError as exc:

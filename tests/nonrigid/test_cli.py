@@ -109,9 +109,42 @@ def test_bad_input_exit_code_2(tmp_path, case):
     assert not out.exists() or not [p for p in out.iterdir() if not p.name.startswith(".")]
 
 
-def test_debug_shows_traceback(tmp_path):
+def test_debug_shows_the_traceback_and_keeps_exit_code_2(tmp_path):
+    """--debug adds the traceback; bad input is still bad input (exit 2), ending with the usual one line."""
     code, _, stderr = run_cli("run", "--source", tmp_path / "nope.ply", "--target", tmp_path / "x.ply", "--debug")
-    assert code != 0 and "Traceback" in stderr
+    assert code == 2, (code, stderr)
+    assert "Traceback (most recent call last)" in stderr and "InputError" in stderr
+    assert stderr.strip().splitlines()[-1] == f"error: {tmp_path / 'nope.ply'}: file not found"
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["run", "--bogus"], "unrecognized arguments: --bogus"),
+    (["run", "--pair", "p.npz", "--seed", "x"], "argument --seed: invalid int value: 'x'"),
+    (["eval"], "the following arguments are required: --data"),
+])
+def test_bad_usage_is_exit_code_2_naming_the_option(args, expected):
+    """argparse's usage lines, then one error line naming the option (no traceback)."""
+    code, _, stderr = run_cli(*args)
+    assert code == 2, (code, stderr)
+    lines = stderr.strip().splitlines()
+    assert "error: " in lines[-1] and expected in lines[-1], lines[-1]
+    assert "Traceback" not in stderr and lines[0].startswith("usage: nonrigid")
+
+
+@pytest.mark.parametrize("error, line", [
+    (RuntimeError("boom\nsecond line"), "internal error: RuntimeError: boom (rerun with --debug for the traceback)"),
+    (None, "error: stage 'deform': warped points are NaN (a numerical failure; rerun with --debug for the traceback)"),
+])
+def test_internal_failure_is_exit_code_1_with_one_line(monkeypatch, capsys, error, line):
+    import nonrigid.cli as cli
+    from nonrigid.errors import NumericalError
+
+    def broken(args):
+        raise error if error is not None else NumericalError("deform", "warped points are NaN")
+
+    monkeypatch.setattr(cli, "cmd_run", broken)
+    assert main(["run", "--pair", "p.npz", "--quiet"]) == 1
+    assert capsys.readouterr().err.strip().splitlines() == [line]
 
 
 def test_failed_rerun_keeps_previous_outputs(tmp_path):
