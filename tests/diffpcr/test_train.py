@@ -238,21 +238,69 @@ def test_bad_train_input_is_exit_code_2(tmp_path, data, capsys):
     assert "nope" in capsys.readouterr().err
 
 
+# Run under torchrun in place of ``-m diffpcr.train``: the same command, and each rank then saves the state of the
+# model it trained (rank 0 alone writes the run's files), plus the state it started from.
+RECORD_REPLICAS = """
+import os, sys
+
+import torch
+
+import diffpcr.train as train_module
+
+models, initial = [], []
+
+
+class Recorded(train_module.DiffPCR):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        models.append(self)
+        initial.append({k: v.detach().clone() for k, v in self.state_dict().items()})
+
+
+train_module.DiffPCR = Recorded
+code = train_module.main(sys.argv[1:])
+assert len(models) == 1, len(models)
+final = {k: v.detach().cpu().clone() for k, v in models[0].state_dict().items()}
+out = sys.argv[sys.argv.index("--out") + 1]
+torch.save({"final": final, "initial": initial[0]}, os.path.join(out, "replica%s.pt" % os.environ["RANK"]))
+sys.exit(code)
+"""
+
+
 @pytest.mark.slow
-def test_train_under_torchrun_with_two_processes(tmp_path, data):
+def test_train_under_torchrun_with_two_processes_keeps_the_replicas_equal(tmp_path, data):
+    """DistributedDataParallel averages the gradients, so the two replicas (different pairs, different t and ε per
+    rank) take the same steps from the same start and end with bit-identical weights; rank 0's last.pt holds them.
+    (One rank with batch 2 is not the same run as two ranks with batch 1: t and ε are drawn per rank, and the
+    instance norm over the stack mixes the clouds of a batch; the code does not promise that equality.)"""
     run = tmp_path / "ddp"
+    script = tmp_path / "record_replicas.py"
+    script.write_text(RECORD_REPLICAS)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "diffpcr.train", "--preset", "small", *sets(), "--data", str(data), "--max-steps", "2",
+           str(script), "--preset", "small", *sets(), "--data", str(data), "--max-steps", "2",
            "--val-steps", "1", "--out", str(run), "--quiet"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
     log = rows(run / "train_log.jsonl")
     assert [r["step"] for r in log] == [1, 2] and all(r["world"] == 2 for r in log)  # rank 0 writes alone
+    assert not any(r["skipped"] for r in log)
     ckpt = load_checkpoint(run / "last.pt")
     assert ckpt.payload["train_state"]["world"] == 2 and ckpt.payload["step"] == 2
     # 3 pairs over 2 ranks: DistributedSampler pads to 4 → one batch of 2 per rank and epoch
     assert log[1]["epoch"] == 1
+
+    replicas = [torch.load(run / f"replica{rank}.pt", weights_only=True) for rank in (0, 1)]
+    names = list(replicas[0]["final"])
+    assert names == list(replicas[1]["final"]) == list(ckpt.model_state)
+    for name in names:
+        assert torch.equal(replicas[0]["initial"][name], replicas[1]["initial"][name]), name  # one start
+        assert torch.equal(replicas[0]["final"][name], replicas[1]["final"][name]), name
+        assert torch.equal(replicas[0]["final"][name], ckpt.model_state[name].cpu()), name
+    # and they trained: the steps moved the weights
+    moved = [n for n in names if replicas[0]["final"][n].is_floating_point()
+             and not torch.equal(replicas[0]["final"][n], replicas[0]["initial"][n])]
+    assert len(moved) > len(names) // 2, moved
 
 
 def test_train_killed_at_a_random_moment_and_resumed_ends_with_the_uninterrupted_weights(tmp_path, data):
