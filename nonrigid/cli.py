@@ -61,6 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--manifest", default=None, help="text file of pair names to keep (e.g. 4DMatch-F)")
     p.add_argument("--retry-failed", action="store_true", help="rerun pairs recorded as errors")
     p.add_argument("--limit", type=int, default=None, help="only the first N pairs (sorted)")
+    p.add_argument("--shard", default=None, metavar="I/N",
+                   help="run only shard I of N (0 <= I < N: pairs k with k %% N == I of the sorted list) into "
+                        "<out>/shard-I-of-N/; under torchrun RANK/WORLD_SIZE is the default; then --merge")
+    p.add_argument("--merge", action="store_true",
+                   help="merge the shard folders of --out into its results.jsonl and summary.json (give the "
+                        "shards' --data, --manifest, --limit and config options)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("filter", parents=[common], help="4DMatch-F: drop near-rigid pairs")
@@ -238,20 +244,51 @@ def _demo_comparison(config: dict, pair, epe: float, seed: int) -> str:
 
 
 def cmd_eval(args) -> int:
-    from .evaluation import run_eval
+    from .evaluation import SHARD_SUMMARY, merge_shards, parse_shard, run_eval, shard_folder, shard_from_env
 
+    if args.merge and args.shard is not None:
+        raise InputError("--merge", "give either --shard I/N (run one shard) or --merge (merge them), not both")
+    if args.merge and args.retry_failed:
+        raise InputError("--retry-failed", "applies to a shard's run (--shard I/N), not to --merge")
+    shard = parse_shard(args.shard) if args.shard is not None else None
+    if shard is None and not args.merge:
+        shard = shard_from_env()  # torchrun: one shard per rank, no process group
     config = _config(args)
     out = Path(args.out or "out/eval")
-    summary = run_eval(args.data, config, out, manifest=args.manifest, retry_failed=args.retry_failed,
-                       progress=not args.quiet, limit=args.limit)
+    if args.merge:
+        summary = merge_shards(args.data, config, out, manifest=args.manifest, limit=args.limit)
+        where, scope = f"{out}/summary.json", "merged: "
+    else:
+        if shard is not None:
+            _use_local_gpu(config)
+        summary = run_eval(args.data, config, out, manifest=args.manifest, retry_failed=args.retry_failed,
+                           progress=not args.quiet, limit=args.limit, shard=shard)
+        where, scope = f"{out}/summary.json", ""
+        if shard is not None:
+            where = f"{out}/{shard_folder(*shard)}/{SHARD_SUMMARY}; merge with --merge once every shard has finished"
+            scope = f"shard {shard[0]}/{shard[1]}: "
     ok = summary["pairs"] - summary["failed"]
     failures = ""
     if summary["failed"]:  # the headline counts them: say how
         failures = (f" ({summary['failed_as_identity']} failed scored as identity, "
                     f"{summary['failed_unscorable']} unscorable left out)")
-    _print(args, f"eval: {ok}/{summary['pairs']} pairs ok{failures}; {_format_metrics(summary)}; "
-                 f"{summary['seconds_per_pair'] or 0:.2f} s/pair; wrote {out}/summary.json")
+    _print(args, f"eval: {scope}{ok}/{summary['pairs']} pairs ok{failures}; {_format_metrics(summary)}; "
+                 f"{summary['seconds_per_pair'] or 0:.2f} s/pair; wrote {where}")
+    if shard is not None and summary["pairs"] == 0:  # more shards than pairs: nothing to do is not a failure
+        return 0
     return 0 if ok > 0 else 1
+
+
+def _use_local_gpu(config: dict) -> None:
+    """Under torchrun with several GPUs, ``--device cuda`` means this process's GPU (LOCAL_RANK)."""
+    import os
+
+    import torch
+
+    local_rank = os.environ.get("LOCAL_RANK")
+    if config.get("device") == "cuda" and local_rank is not None and local_rank.isdigit() \
+            and torch.cuda.device_count() > 1:
+        torch.cuda.set_device(int(local_rank) % torch.cuda.device_count())
 
 
 def cmd_filter(args) -> int:

@@ -11,12 +11,21 @@ deformation (zero flow): its error row carries ``identity_metrics``, computed fr
 truth when it failed. A pair with no ground truth to score (its file cannot be read, or it has none)
 cannot be scored at all: it is counted in ``failed_unscorable`` and named in ``unscorable_pairs``,
 and left out of the means. ``successful_only`` keeps the means over the successful pairs alone.
+
+Sharding (``eval --shard I/N``, 0 <= I < N): shard I takes the pairs whose index in the sorted pair list is
+I modulo N and writes them into its own folder ``<out>/shard-I-of-N/`` (its ``results.jsonl``, its own lock,
+``shard.json`` saying what it ran); :func:`merge_shards` (``eval --merge``) checks that the shards cover the pair
+list exactly once with one config and writes ``<out>/results.jsonl`` and ``<out>/summary.json``, the same as one
+process writes (timings apart), plus ``<out>/merge.json``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
+import socket
 import time
 import traceback
 from pathlib import Path
@@ -24,12 +33,12 @@ from typing import Optional
 
 from .errors import InputError, NumericalError
 from .fourdmatch import find_pairs, manifest_hash, read_manifest, select_by_manifest
-from .fsutil import folder_lock, write_json
+from .fsutil import LOCK_NAME, folder_lock, write_json, write_text
 from .metrics import mean_over_pairs
 from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
 __all__ = ["read_results", "append_result", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
-           "HEADLINE_RULE"]
+           "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
 
@@ -157,13 +166,9 @@ def _identity_from_file(pipeline: Pipeline, path: Path) -> Optional[dict]:
     return _identity_metrics_or_none(pair, pipeline.eval_cfg)
 
 
-def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str | None = None,
-             retry_failed: bool = False, progress: bool = True, limit: int | None = None) -> dict:
-    """Evaluate every pair under ``data`` (folder, glob or file); returns the summary dict.
-
-    The folder's lock is held throughout: a second ``eval`` (or ``run``) on the same ``out_dir``
-    gets InputError at once instead of running every pair again beside this one.
-    """
+def _select_pairs(data: str, manifest: str | None, limit: int | None) -> tuple[list, dict]:
+    """The sorted pair list of ``eval`` (``--data``, then ``--manifest``, then ``--limit``) and the summary's
+    ``data`` / ``manifest`` / ``manifest_hash`` keys."""
     refs = find_pairs(data)
     extra: dict = {"data": str(data)}
     if manifest is not None:
@@ -173,13 +178,39 @@ def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str 
         extra["manifest_hash"] = manifest_hash(names)
     if limit is not None:
         refs = refs[:limit]
+    return refs, extra
+
+
+def run_eval(data: str, config: dict, out_dir: str | os.PathLike, manifest: str | None = None,
+             retry_failed: bool = False, progress: bool = True, limit: int | None = None,
+             shard: tuple[int, int] | None = None) -> dict:
+    """Evaluate every pair under ``data`` (folder, glob or file); returns the summary dict.
+
+    The folder's lock is held throughout: a second ``eval`` (or ``run``) on the same ``out_dir``
+    gets InputError at once instead of running every pair again beside this one.
+
+    ``shard=(i, n)``: only the pairs ``refs[i::n]`` of the sorted pair list, into ``out_dir/shard-i-of-n/``
+    (locked on its own, so shards run side by side in one ``out_dir``); the summary returned (and written
+    there as ``shard_summary.json``) covers that shard alone. :func:`merge_shards` makes the benchmark's.
+    """
+    refs, extra = _select_pairs(data, manifest, limit)
     out_dir = ensure_writable_dir(out_dir)
-    with folder_lock(out_dir, "eval"):  # a second eval on this --out is refused, not interleaved
-        return _run_eval_locked(refs, config, out_dir, extra, retry_failed, progress)
+    if shard is None:
+        with folder_lock(out_dir, "eval"):  # a second eval on this --out is refused, not interleaved
+            return _run_eval_locked(refs, config, out_dir, extra, retry_failed, progress)
+    index, count = shard
+    if (out_dir / "results.jsonl").exists() and not (out_dir / MERGE_RECORD).exists():
+        raise InputError(out_dir, "holds the results.jsonl of an eval without --shard; its merge would overwrite "
+                                  "them: give the shards another --out")
+    shard_dir = ensure_writable_dir(out_dir / shard_folder(index, count))
+    with folder_lock(shard_dir, f"eval --shard {index}/{count}"):  # shards lock their own folders, not --out
+        _claim_shard(shard_dir, _shard_record(refs, index, count, config, extra, limit))
+        return _run_eval_locked(shard_refs(refs, index, count), config, shard_dir, extra, retry_failed, progress,
+                                summary_name=SHARD_SUMMARY)
 
 
 def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry_failed: bool,
-                     progress: bool) -> dict:
+                     progress: bool, summary_name: str = "summary.json") -> dict:
     from tqdm import tqdm
 
     results_path = out_dir / "results.jsonl"
@@ -231,5 +262,258 @@ def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry
         if row.get("status") != "ok" and "identity_metrics" not in row:
             row["identity_metrics"] = _identity_from_file(pipeline, by_name[row["pair"]])
     summary = summarize(rows, config["matcher"]["name"], config["backend"]["name"], config, extra)
+    write_json(out_dir / summary_name, summary)
+    return summary
+
+
+
+# ------------------------------------------------------------------------------------------- sharding
+
+SHARD_RECORD = "shard.json"
+SHARD_SUMMARY = "shard_summary.json"
+MERGE_RECORD = "merge.json"
+ASSIGNMENT_RULE = "pair k of the sorted pair list (k from 0) goes to shard k % N"
+_SHARD_TEXT = re.compile(r"\s*(\d+)\s*/\s*(\d+)\s*")
+_SHARD_DIR = re.compile(r"shard-(\d+)-of-(\d+)")
+_UNSET = object()
+
+
+def parse_shard(text: str, source: str = "--shard") -> tuple[int, int]:
+    """``"I/N"`` as ``(I, N)``; shards are numbered from 0, so 0 <= I < N. InputError naming ``source`` otherwise."""
+    match = _SHARD_TEXT.fullmatch(str(text))
+    if match and 0 <= int(match.group(1)) < int(match.group(2)):
+        return int(match.group(1)), int(match.group(2))
+    raise InputError(source, f"expected I/N with 0 <= I < N (shards are numbered from 0: 0/4, 1/4, 2/4, 3/4), "
+                             f"got {text!r}")
+
+
+def shard_from_env(environ=None) -> tuple[int, int] | None:
+    """The shard ``(RANK, WORLD_SIZE)`` of a process started by ``torchrun``, None outside it (or with one process)."""
+    env = os.environ if environ is None else environ
+    if "WORLD_SIZE" not in env:
+        return None
+    try:
+        count, index = int(env["WORLD_SIZE"]), int(env.get("RANK", ""))
+    except ValueError:
+        raise InputError("WORLD_SIZE/RANK", f"expected two integers from torchrun, got WORLD_SIZE="
+                                            f"{env.get('WORLD_SIZE')!r} RANK={env.get('RANK')!r}") from None
+    if count <= 1:
+        return None
+    if not 0 <= index < count:
+        raise InputError("WORLD_SIZE/RANK", f"RANK={index} is not in 0..{count - 1}")
+    return index, count
+
+
+def shard_folder(index: int, count: int) -> str:
+    """The folder of shard ``index``/``count`` inside eval's ``--out``."""
+    return f"shard-{index}-of-{count}"
+
+
+def shard_refs(refs: list, index: int, count: int) -> list:
+    """Shard ``index``'s pairs of the sorted list ``refs``: every ``count``-th from ``index`` (no timing involved)."""
+    return refs[index::count]
+
+
+def _pair_list_hash(refs: list) -> str:
+    return manifest_hash(r.name for r in refs)
+
+
+def _plain_json(value):
+    return json.loads(json.dumps(value))
+
+
+def _shard_record(refs: list, index: int, count: int, config: dict, extra: dict, limit: int | None) -> dict:
+    """What shard.json says: which shard of which pair list, run with which config."""
+    return {"shard": f"{index}/{count}", "index": index, "count": count, "assignment": ASSIGNMENT_RULE,
+            "pairs_total": len(refs), "pairs_assigned": len(shard_refs(refs, index, count)),
+            "pair_list_hash": _pair_list_hash(refs), "manifest_hash": extra.get("manifest_hash"), **extra,
+            "limit": limit, "config": _plain_json(config), "host": socket.gethostname()}
+
+
+def _read_record(folder: Path) -> dict:
+    path = folder / SHARD_RECORD
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "not found: this folder was not written by eval --shard") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"not readable ({exc})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("config"), dict):
+        raise InputError(path, "not a shard record (no config)")
+    return record
+
+
+def _config_differences(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys where two configs differ, as ``key=A vs B`` (``(unset)`` where one lacks the key)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out: list[str] = []
+        for key in sorted(set(a) | set(b), key=str):
+            out += _config_differences(a.get(key, _UNSET), b.get(key, _UNSET), f"{prefix}{key}.")
+        return out
+    if a == b:
+        return []
+    show = lambda v: "(unset)" if v is _UNSET else repr(v)  # noqa: E731
+    return [f"{prefix[:-1]}={show(a)} vs {show(b)}"]
+
+
+def _list_briefly(items: list, most: int = 8) -> str:
+    shown = ", ".join(str(x) for x in items[:most])
+    return shown + (f" and {len(items) - most} more" if len(items) > most else "")
+
+
+def _record_differences(before: dict, now: dict) -> list[str]:
+    """How a shard's earlier record differs from this run's, in words (empty: the same work)."""
+    out = []
+    if before.get("pair_list_hash") != now["pair_list_hash"]:
+        out.append(f"another pair list ({before.get('pairs_total')} pairs, hash {before.get('pair_list_hash')}; "
+                   f"now {now['pairs_total']} pairs, hash {now['pair_list_hash']})")
+    if before.get("manifest_hash") != now["manifest_hash"]:
+        out.append(f"another manifest (hash {before.get('manifest_hash')}; now {now['manifest_hash']})")
+    diffs = _config_differences(before["config"], now["config"])
+    if diffs:
+        out.append(f"another config ({'; '.join(diffs[:5])})")
+    return out
+
+
+def _claim_shard(shard_dir: Path, record: dict) -> None:
+    """Write shard.json; a shard folder resumed with other data or another config is refused."""
+    if (shard_dir / SHARD_RECORD).exists():
+        problems = _record_differences(_read_record(shard_dir), record)
+        if problems:
+            raise InputError(shard_dir, f"this shard was started with {', '.join(problems)}: resume it with the "
+                                        "options it was started with, or give another --out")
+    write_json(shard_dir / SHARD_RECORD, record)
+
+
+def _find_shard_folders(out_dir: Path) -> dict[tuple[int, int], Path]:
+    found = {}
+    for path in out_dir.iterdir():
+        match = _SHARD_DIR.fullmatch(path.name)
+        if match and path.is_dir() and int(match.group(1)) < int(match.group(2)):
+            found[(int(match.group(1)), int(match.group(2)))] = path
+    return found
+
+
+def _lock_holder(folder: Path) -> str:
+    try:
+        return (folder / LOCK_NAME).read_text().strip() or "another process"
+    except OSError:
+        return "another process"
+
+
+def _without_device(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k != "device"}
+
+
+def merge_shards(data: str, config: dict, out_dir: str | os.PathLike, manifest: str | None = None,
+                 limit: int | None = None) -> dict:
+    """Merge the shard folders of ``out_dir`` into its ``results.jsonl`` and ``summary.json``; returns the summary.
+
+    ``data``, ``manifest``, ``limit`` and ``config`` are those the shards were run with (the shard command
+    with ``--merge`` instead of ``--shard``; the device may differ: the merge computes nothing). Checked
+    before anything is written, each failure an InputError naming what is wrong: the shard folders are of one
+    split N and none is still running; every shard ran on this pair list (its names' hash), this manifest
+    and this config (the shards also with one device); every pair has exactly one row, in the shard it is
+    assigned to (the missing shards and pairs are named). The rows are written in the sorted pair order and
+    summarised as one process summarises them, so summary.json equals a single process's except
+    ``seconds_per_pair``. ``merge.json`` records the shards merged.
+    """
+    refs, extra = _select_pairs(data, manifest, limit)
+    out_dir = Path(out_dir)
+    if not out_dir.is_dir():
+        raise InputError(out_dir, "not found: nothing to merge (give the --out the shards wrote into)")
+    ensure_writable_dir(out_dir)
+    found = _find_shard_folders(out_dir)
+    if not found:
+        raise InputError(out_dir, "holds no shard folders (shard-I-of-N, written by eval --shard I/N): nothing "
+                                  "to merge")
+    counts = sorted({count for _, count in found})
+    if len(counts) > 1:
+        splits = _list_briefly(sorted(path.name for path in found.values()))
+        raise InputError(out_dir, f"holds shards of different splits ({splits}): remove the stale split's folders "
+                                  "or merge in another --out")
+    if (out_dir / "results.jsonl").exists() and not (out_dir / MERGE_RECORD).exists():
+        raise InputError(out_dir / "results.jsonl", "was written by an eval without --shard; a merge would "
+                                                    "overwrite it: merge the shards in another --out")
+    with folder_lock(out_dir, "eval --merge"), contextlib.ExitStack() as held:
+        for (index, count), folder in sorted(found.items()):
+            try:
+                held.enter_context(folder_lock(folder, "eval --merge"))  # no shard appends while we read
+            except InputError:
+                raise InputError(folder, f"shard {index}/{count} is still running ({_lock_holder(folder)}): "
+                                         "merge once it has finished") from None
+        return _merge_locked(refs, extra, config, out_dir, found, counts[0])
+
+
+def _merge_locked(refs: list, extra: dict, config: dict, out_dir: Path, found: dict, count: int) -> dict:
+    names = [r.name for r in refs]
+    records = {index: _read_record(folder) for (index, _), folder in sorted(found.items())}
+    expected_hash = _pair_list_hash(refs)
+    for index, record in records.items():
+        folder = found[(index, count)]
+        if record.get("pair_list_hash") != expected_hash:
+            raise InputError(folder, f"shard {index}/{count} ran on another pair list ({record.get('pairs_total')} "
+                                     f"pairs, hash {record.get('pair_list_hash')}) than --data {extra['data']} gives "
+                                     f"here ({len(refs)} pairs, hash {expected_hash}): merge with the shards' --data, "
+                                     "--manifest and --limit")
+        if record.get("manifest_hash") != extra.get("manifest_hash"):
+            raise InputError(folder, f"shard {index}/{count} ran with manifest hash {record.get('manifest_hash')}, "
+                                     f"this merge has {extra.get('manifest_hash')}: merge with the shards' --manifest")
+    first = min(records)
+    for index, record in records.items():
+        diffs = _config_differences(records[first]["config"], record["config"])
+        if diffs:
+            raise InputError(found[(index, count)], f"shards {first}/{count} and {index}/{count} ran with different "
+                                                    f"configs ({'; '.join(diffs[:5])}): rerun one of them with the "
+                                                    "other's options")
+    shard_config = records[first]["config"]
+    diffs = _config_differences(_without_device(shard_config), _without_device(_plain_json(config)))
+    if diffs:
+        raise InputError(found[(first, count)], f"the shards ran with another config than this merge has "
+                                                f"(shard vs merge: {'; '.join(diffs[:5])}): merge with the shards' "
+                                                "--config, --set, --matcher, --pruner, --backend and --seed")
+
+    rows_by_pair: dict = {}
+    missing: list[str] = []
+    for index in range(count):
+        assigned = names[index::count]
+        if index not in records:
+            if assigned:
+                missing.append(f"shard {index}/{count} (no folder {shard_folder(index, count)}): "
+                               f"{_list_briefly(assigned)}")
+            continue
+        path = found[(index, count)] / "results.jsonl"
+        seen: dict = {}
+        for row in read_results(path):
+            if row.get("pair") in seen:
+                raise InputError(path, f"has two rows of pair {row.get('pair')}")
+            seen[row.get("pair")] = row
+        stray = sorted(set(seen) - set(assigned), key=str)
+        if stray:
+            raise InputError(path, f"has rows of pairs that are not shard {index}/{count}'s: {_list_briefly(stray)}")
+        lacking = [name for name in assigned if name not in seen]
+        if lacking:
+            missing.append(f"shard {index}/{count} ({len(lacking)} of its {len(assigned)} pairs have no row): "
+                           f"{_list_briefly(lacking)}")
+        rows_by_pair.update(seen)
+    if missing:
+        raise InputError(out_dir, "not every pair has a row, nothing was merged: " + "; ".join(missing)
+                                  + " (run or finish those shards with eval --shard I/N, or copy their folders here)")
+
+    rows = [rows_by_pair[name] for name in names]  # the sorted order one process writes
+    write_json(out_dir / MERGE_RECORD, {
+        "shards": count, "assignment": ASSIGNMENT_RULE, "pairs": len(rows), "pair_list_hash": expected_hash,
+        "folders": [shard_folder(index, count) for index in range(count)],
+        "from": {shard_folder(index, count): {key: records[index].get(key)
+                                              for key in ("host", "data", "pairs_assigned")}
+                 for index in sorted(records)}})
+    write_text(out_dir / "results.jsonl", "".join(json.dumps(row) + "\n" for row in rows))
+    by_name = {r.name: r.path for r in refs}
+    pipeline = None
+    for row in rows:  # error rows written before identity_metrics existed: score them from the file, as run_eval does
+        if row.get("status") != "ok" and "identity_metrics" not in row:
+            pipeline = pipeline or Pipeline(config)
+            row["identity_metrics"] = _identity_from_file(pipeline, by_name[row["pair"]])
+    summary = summarize(rows, shard_config["matcher"]["name"], shard_config["backend"]["name"], shard_config, extra)
     write_json(out_dir / "summary.json", summary)
     return summary
