@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 __all__ = [
     "BackboneConfig", "TransformerConfig", "DenoiserConfig", "DiffusionConfig", "SamplerConfig",
-    "CorrespondenceConfig", "LossConfig", "TrainConfig", "DiffPCRConfig", "presets", "from_dict", "to_dict",
-    "validate", "with_compat_official",
+    "CorrespondenceConfig", "LossConfig", "TrainConfig", "DiffPCRConfig", "PRESETS", "preset", "presets",
+    "preset_yaml", "from_dict", "to_dict", "validate", "with_compat_official",
 ]
 
 
@@ -330,32 +330,22 @@ def from_dict(values: dict) -> DiffPCRConfig:
     """Build a DiffPCRConfig from a (yaml-loaded) dict.
 
     ``values["preset"]`` (default "paper") names the preset the other keys are merged into, section by section,
-    so ``{"preset": "small", "denoiser": {"n_layers": 2}}`` is the small preset with two denoiser layers.
-    Unknown sections or keys, and values of the wrong type, raise ``nonrigid.errors.InputError``.
+    so ``{"preset": "small", "denoiser": {"n_layers": 2}}`` is the small preset with two denoiser layers
+    (``preset("small", denoiser={"n_layers": 2})``). Unknown sections or keys, and values of the wrong type,
+    raise ``nonrigid.errors.InputError``.
     """
-    from nonrigid.config import build_dataclass, deep_merge
     from nonrigid.errors import InputError
 
     if not isinstance(values, dict):
         raise InputError("diffpcr config", f"expected a mapping, got {type(values).__name__}")
-    name = values.get("preset", "paper")
-    table = presets()
-    if name not in table:
-        raise InputError("diffpcr config", f"unknown preset {name!r}; known: {', '.join(sorted(table))}")
     unknown = sorted(set(values) - set(_SECTIONS) - {"preset"})
     if unknown:
         raise InputError("diffpcr config", f"unknown section(s) {', '.join(unknown)}; known: "
                                            f"{', '.join(sorted(_SECTIONS))}, preset")
-    merged = deep_merge(to_dict(table[name]), {k: v for k, v in values.items() if k != "preset"})
-    sections = {}
-    for key, cls in _SECTIONS.items():
-        if not isinstance(merged[key], dict):
+    for key, section in values.items():
+        if key != "preset" and not isinstance(section, dict):
             raise InputError("diffpcr config", f"section {key!r} must be a mapping")
-        sections[key] = build_dataclass(cls, merged[key], where=key)
-    try:
-        return DiffPCRConfig(**sections, preset=name)
-    except ValueError as exc:
-        raise InputError("diffpcr config", str(exc)) from None
+    return preset(values.get("preset", "paper"), **{k: v for k, v in values.items() if k != "preset"})
 
 
 def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
@@ -375,24 +365,64 @@ def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
     return out
 
 
-def presets() -> dict[str, DiffPCRConfig]:
-    """Fresh preset configs: "paper" (4DMatch values of the paper) and "small" (trainable on 2 CPU cores)."""
-    paper = DiffPCRConfig(preset="paper")
-
+PRESETS: dict[str, dict] = {
+    # The 4DMatch values of the paper: the dataclass defaults.
+    "paper": {},
     # Small: d = 96 (96/6 = 16, 96/4 = 24), a 0.02 m first grid (coarse nodes at 4·dl0 = 0.08 m), so about
     # 8× fewer coarse nodes than the paper's 0.04 m level; the rotary voxel and the GT radius scale with the
     # coarse grid (0.04 → 0.08 m, 0.024 → 0.048 m: 0.6 × the coarse spacing, as in the paper).
-    d = 96
-    small = DiffPCRConfig(
-        backbone=BackboneConfig(first_subsampling_dl=0.02, feature_dim=d, first_feats=32, max_points=8000),
-        transformer=TransformerConfig(feature_dim=d, n_heads=4, rotary_voxel=0.08),
-        denoiser=DenoiserConfig(feature_dim=d, n_heads=4, n_layers=4, rotary_voxel=0.08),
-        loss=LossConfig(gt_match_radius=0.048),
+    "small": {
+        "backbone": {"first_subsampling_dl": 0.02, "feature_dim": 96, "first_feats": 32, "max_points": 8000},
+        "transformer": {"feature_dim": 96, "n_heads": 4, "rotary_voxel": 0.08},
+        "denoiser": {"feature_dim": 96, "n_heads": 4, "n_layers": 4, "rotary_voxel": 0.08},
+        "loss": {"gt_match_radius": 0.048},
         # Adam converges in far fewer steps than SGD(0.015, 0.93) on a CPU budget of a few hours.
         # Rotations bounded to ±20° per Euler angle (the synthetic camera rig already varies the view): with
         # Lepard's full-range rotations the first few hundred CPU steps learned nothing (docs/DIFFPCR.md).
-        train=TrainConfig(optimizer="adam", lr=1e-3, weight_decay=0.0, lr_decay=0.7, epochs=4,
-                          grad_clip_norm=10.0, augment_rotation_deg=20.0),
-        preset="small",
-    )
-    return {"paper": paper, "small": small}
+        "train": {"optimizer": "adam", "lr": 1e-3, "weight_decay": 0.0, "lr_decay": 0.7, "epochs": 4,
+                  "grad_clip_norm": 10.0, "augment_rotation_deg": 20.0},
+    },
+}
+"""Named override dicts (section -> field -> value) on the :class:`DiffPCRConfig` defaults: "paper" (the paper's
+4DMatch values) and "small" (trainable on 2 CPU cores). The project's one preset convention
+(``nonrigid.config.build_preset``), as ``ndp.config.PRESETS``."""
+
+
+def preset(name: str, **overrides) -> DiffPCRConfig:
+    """A fresh config of preset ``name`` with optional section overrides, e.g. ``preset("small",
+    denoiser={"n_layers": 2})`` (merged into the preset's own dicts); ``cfg.preset`` is ``name``.
+
+    Raises:
+        nonrigid.errors.InputError: unknown preset, section or key, a wrong type, or sections that disagree.
+    """
+    from nonrigid.config import build_preset
+    from nonrigid.errors import InputError
+
+    try:
+        return build_preset(DiffPCRConfig, PRESETS, name, overrides, where="diffpcr config", name_field="preset")
+    except InputError:
+        raise
+    except ValueError as exc:  # validate(): sections that disagree
+        raise InputError("diffpcr config", str(exc)) from None
+
+
+def presets() -> dict[str, DiffPCRConfig]:
+    """Fresh configs of every preset: ``{name: preset(name)}``."""
+    return {name: preset(name) for name in PRESETS}
+
+
+def preset_yaml(name: str) -> str:
+    """The text of ``configs/diffpcr/<name>.yaml``: every field of ``preset(name)`` spelled out, for
+    ``nonrigid train --config configs/diffpcr/<name>.yaml`` (loaded by :func:`from_dict`). Regenerate with
+    ``python scripts/write_preset_configs.py``."""
+    import yaml
+
+    notes = {"paper": "the 4DMatch values of the Diff-PCR paper and the official code (docs/DIFFPCR.md)",
+             "small": "trainable on 2 CPU cores (d = 96, a 0.02 m first grid, Adam)"}
+    header = [f"# Diff-PCR matcher, preset `{name}` (diffpcr/config.py PRESETS):", f"# {notes.get(name, name)}.",
+              "# Every field spelled out:",
+              f"#   nonrigid train --config configs/diffpcr/{name}.yaml --data DIR --out RUN [--set SECTION.KEY=VALUE]",
+              "# Generated from the code by `python scripts/write_preset_configs.py` (tests/nonrigid/test_presets.py",
+              "# fails when this file is stale): edit diffpcr/config.py, not this file. backbone.neighbour_limits:",
+              "# null = calibrated once from the training data at the start of a fresh run, stored in its checkpoints."]
+    return "\n".join(header) + "\n" + yaml.safe_dump(to_dict(preset(name)), sort_keys=False)

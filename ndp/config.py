@@ -1,9 +1,11 @@
 """Typed configuration of the Neural Deformation Pyramid and its presets.
 
 Every constant of the model, the losses and the per-level optimiser is a field of
-:class:`NDPConfig`; presets are plain override dicts in :data:`PRESETS` (mirrored by
-``configs/ndp/*.yaml``). Values of the reference code (rabbityl/DeformationPyramid,
-``config/NDP.yaml`` and ``config/LNDP.yaml``) are the defaults.
+:class:`NDPConfig`; presets follow the project's one convention (``nonrigid.config.build_preset``):
+override dicts in :data:`PRESETS`, built by :func:`preset`. ``configs/ndp/<preset>.yaml`` are pipeline
+configs generated from them (:func:`preset_yaml`; ``python scripts/write_preset_configs.py``).
+Values of the reference code (rabbityl/DeformationPyramid, ``config/NDP.yaml`` and
+``config/LNDP.yaml``) are the defaults.
 """
 
 from __future__ import annotations
@@ -12,10 +14,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Optional
 
-from nonrigid.config import build_dataclass
+from nonrigid.config import build_dataclass, build_preset
 from nonrigid.errors import InputError
 
-__all__ = ["NDPConfig", "PRESETS", "preset", "LOSS_MODES", "LANDMARK_LOSSES", "MOTION_TYPES"]
+__all__ = ["NDPConfig", "PRESETS", "preset", "preset_yaml", "LOSS_MODES", "LANDMARK_LOSSES", "MOTION_TYPES"]
 
 LOSS_MODES = ("auto", "chamfer", "landmark", "mixed")
 LANDMARK_LOSSES = ("l2", "geman_mcclure", "truncated")
@@ -150,15 +152,9 @@ class NDPConfig:
         """
         options = dict(options or {})
         name = options.pop("preset", None)
-        base = dict(PRESETS[_check_preset(name)]) if name is not None else {}
-        base.update(options)
-        return build_dataclass(cls, base, where="ndp")
-
-
-def _check_preset(name: object) -> str:
-    if not isinstance(name, str) or name not in PRESETS:
-        raise InputError("ndp", f"preset: unknown preset {name!r}; known: {', '.join(PRESETS)}")
-    return name
+        if name is None:
+            return build_dataclass(cls, options, where="ndp")
+        return build_preset(cls, PRESETS, name, options, where="ndp")
 
 
 PRESETS: dict[str, dict] = {
@@ -196,7 +192,49 @@ PRESETS: dict[str, dict] = {
 }
 """Named override sets on top of the :class:`NDPConfig` defaults."""
 
+_NOTES = {
+    "reference": "NDP of the paper (rabbityl/DeformationPyramid config/NDP.yaml): chamfer only, 9 levels",
+    "lndp": "LNDP (config/LNDP.yaml): landmark loss only, 10 levels; stop_loss 1e-6, not 1e-4 (docs/NDP.md)",
+    "reference_consecutive": "the reference with consecutive-stall patience: the default without correspondences",
+    "mixed": "landmarks (Geman-McClure, confidence-weighted) + 0.1 x truncated chamfer (docs/NDP.md)",
+    "robust": "mixed with an annealed robust scale and a chamfer-only refit: the default with correspondences "
+              "(docs/PRUNING.md)",
+}
+"""One line per preset for the header of its YAML file."""
+
 
 def preset(name: str, **overrides) -> NDPConfig:
-    """The config of preset ``name`` (a key of :data:`PRESETS`) with optional field overrides."""
-    return NDPConfig.from_options({"preset": name, **overrides})
+    """The config of preset ``name`` (a key of :data:`PRESETS`) with optional field overrides.
+
+    Raises:
+        InputError: unknown preset, unknown field, wrong type or invalid value.
+    """
+    return build_preset(NDPConfig, PRESETS, name, overrides, where="ndp")
+
+
+def preset_yaml(name: str) -> str:
+    """The text of ``configs/ndp/<name>.yaml``: a pipeline config whose ``backend`` section is the preset.
+
+    ``nonrigid run --config configs/ndp/<name>.yaml ...`` is ``--set backend.preset=<name>``; the resolved
+    values are listed as comments (they are not keys: spelled-out keys would pin ``seed`` and change what the
+    back-end's chamfer fallback starts from). Regenerate with ``python scripts/write_preset_configs.py``.
+    """
+    import yaml
+
+    cfg, own = preset(name), PRESETS[name]
+    lines = [f"# NDP back-end preset `{name}` (ndp/config.py PRESETS):", f"# {_NOTES.get(name, name)}.",
+             "# A pipeline config:",
+             f"#   nonrigid run --config configs/ndp/{name}.yaml --source A --target B",
+             f"# is `--set backend.preset={name}`.",
+             "# Combine with --set backend.<field>=<value>, --matcher, --pruner. Generated from the code by",
+             "#   python scripts/write_preset_configs.py",
+             "# (tests/nonrigid/test_presets.py fails when this file is stale): edit ndp/config.py, not this file.",
+             "#",
+             "# Resolved NDPConfig values (* = set by the preset; the rest are the NDPConfig defaults; `seed` follows",
+             "# the pipeline's --seed unless backend.seed is set):"]
+    for key, value in cfg.to_dict().items():
+        text = yaml.safe_dump({key: value}, default_flow_style=True, width=1000).strip()[1:-1]
+        lines.append(f"#   {text}{'  *' if key in own else ''}")
+    lines.append(yaml.safe_dump({"backend": {"name": "ndp", "preset": name}}, sort_keys=False).rstrip())
+    return "\n".join(lines) + "\n"
+

@@ -12,7 +12,8 @@ import yaml
 
 from .errors import InputError, InputWarning
 
-__all__ = ["parse_value", "apply_overrides", "build_dataclass", "load_yaml", "dump_yaml", "deep_merge"]
+__all__ = ["parse_value", "apply_overrides", "build_dataclass", "build_preset", "load_yaml", "dump_yaml",
+           "deep_merge"]
 
 
 def parse_value(text: str) -> Any:
@@ -103,7 +104,12 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
                 continue
     if origin in (list, tuple) and isinstance(value, (list, tuple)):
         (inner, *_) = typing.get_args(hint) or (Any,)
-        return [(_coerce(v, inner, where) if inner is not Any else v) for v in value]
+        items = [(_coerce(v, inner, where) if inner is not Any else v) for v in value]
+        return tuple(items) if origin is tuple else items  # a tuple field stays a tuple (hashable, frozen)
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):  # a nested section
+        if isinstance(value, hint):
+            return value
+        return build_dataclass(hint, value, where)
     if hint is Any or origin is dict and isinstance(value, dict):
         return value
     raise InputError("--set", f"{where}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
@@ -121,3 +127,25 @@ def build_dataclass(cls: type, values: dict, where: str = "") -> Any:
                                   f"known: {', '.join(sorted(names))}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in values.items()}
     return cls(**kwargs)
+
+
+def build_preset(cls: type, table: dict, name: object, overrides: dict | None = None, *, where: str,
+                 name_field: str | None = None) -> Any:
+    """The dataclass ``cls`` of preset ``name``: the project's one preset convention.
+
+    A preset is an override dict on the dataclass defaults (``table[name]``; nested dicts for nested dataclass
+    sections); ``overrides`` are merged over it (:func:`deep_merge`) and the result is built and type-checked by
+    :func:`build_dataclass`. ``name_field``, when given, is the field that records the preset's name (set to
+    ``name``). ``ndp.config``, ``diffpcr.config`` and ``nonrigid.synth.presets`` each expose ``PRESETS`` (name ->
+    override dict) and ``preset(name, **overrides)`` built on this.
+
+    Raises:
+        InputError: an unknown preset (``"<where>: preset: unknown preset 'x'; known: a, b"``), an unknown key or
+            a value of the wrong type.
+    """
+    if not isinstance(name, str) or name not in table:
+        raise InputError(where, f"preset: unknown preset {name!r}; known: {', '.join(table)}")
+    values = deep_merge(table[name], dict(overrides or {}))
+    if name_field is not None:
+        values[name_field] = name
+    return build_dataclass(cls, values, where=where)

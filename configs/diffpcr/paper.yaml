@@ -1,9 +1,10 @@
-# Diff-PCR matcher, preset "paper": the 4DMatch values of the Diff-PCR paper and the official code
-# (docs/DIFFPCR.md). It mirrors diffpcr.config.presets()["paper"] field by
-# field (tests/diffpcr/test_model.py keeps them equal); variants go through --set, e.g.
-#   nonrigid train --config configs/diffpcr/paper.yaml --data DIR --set train.epochs=40 --out RUN
-# backbone.neighbour_limits: null = calibrated once from the training data at the start of a fresh run and
-# stored in the run's config.yaml and checkpoints.
+# Diff-PCR matcher, preset `paper` (diffpcr/config.py PRESETS):
+# the 4DMatch values of the Diff-PCR paper and the official code (docs/DIFFPCR.md).
+# Every field spelled out:
+#   nonrigid train --config configs/diffpcr/paper.yaml --data DIR --out RUN [--set SECTION.KEY=VALUE]
+# Generated from the code by `python scripts/write_preset_configs.py` (tests/nonrigid/test_presets.py
+# fails when this file is stale): edit diffpcr/config.py, not this file. backbone.neighbour_limits:
+# null = calibrated once from the training data at the start of a fresh run, stored in its checkpoints.
 backbone:
   first_subsampling_dl: 0.01
   subsample_input: false

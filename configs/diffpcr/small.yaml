@@ -1,7 +1,10 @@
-# Diff-PCR matcher, preset "small": trainable on 2 CPU cores (d = 96, a 0.02 m first grid, Adam).
-# It mirrors diffpcr.config.presets()["small"] field by field (tests/diffpcr/test_model.py keeps them equal);
-#   nonrigid train --config configs/diffpcr/small.yaml --data DIR --out RUN
-# backbone.neighbour_limits: null = calibrated once from the training data at the start of a fresh run.
+# Diff-PCR matcher, preset `small` (diffpcr/config.py PRESETS):
+# trainable on 2 CPU cores (d = 96, a 0.02 m first grid, Adam).
+# Every field spelled out:
+#   nonrigid train --config configs/diffpcr/small.yaml --data DIR --out RUN [--set SECTION.KEY=VALUE]
+# Generated from the code by `python scripts/write_preset_configs.py` (tests/nonrigid/test_presets.py
+# fails when this file is stale): edit diffpcr/config.py, not this file. backbone.neighbour_limits:
+# null = calibrated once from the training data at the start of a fresh run, stored in its checkpoints.
 backbone:
   first_subsampling_dl: 0.02
   subsample_input: false

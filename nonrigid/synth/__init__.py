@@ -8,7 +8,7 @@ the same barycentric point on the deformed triangle. ``generate`` writes a whole
 
 from .dataset import MANIFEST_NAME, SPLITS, generate
 from .pair import SynthFailure, make_pair
-from .presets import PRESETS, Preset, SynthConfig, get_preset
+from .presets import PRESETS, Preset, SynthConfig, get_preset, preset
 
 __all__ = [
     "generate",
@@ -17,6 +17,7 @@ __all__ = [
     "SynthConfig",
     "Preset",
     "PRESETS",
+    "preset",
     "get_preset",
     "SPLITS",
     "MANIFEST_NAME",

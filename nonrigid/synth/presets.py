@@ -11,14 +11,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..config import build_preset
 from .deform import FamilyAmplitudes
 
-__all__ = ["Preset", "PRESETS", "SynthConfig", "get_preset"]
+__all__ = ["Preset", "PRESETS", "preset", "SynthConfig", "get_preset"]
 
 
 @dataclass(frozen=True)
 class Preset:
-    """Fields:
+    """Fields (defaults: the ``4dmatch`` preset):
     name: ``4dmatch`` or ``4dlomatch``.
     overlap: [lo, hi] accepted overlap (share of source points with a target point within
         ``SynthConfig.radius`` after the ground-truth motion); lo inclusive, hi exclusive.
@@ -26,27 +27,37 @@ class Preset:
         camera| around the object's vertical axis (random sign); later tries search [0, 180].
     """
 
-    name: str
-    overlap: tuple[float, float]
-    azimuth_offset_deg: tuple[float, float]
+    name: str = "4dmatch"
+    overlap: tuple[float, float] = (0.45, 0.92)
+    azimuth_offset_deg: tuple[float, float] = (0.0, 70.0)
 
     def accepts(self, overlap: float) -> bool:
         lo, hi = self.overlap
         return lo <= overlap < hi if hi < 1.0 else lo <= overlap <= hi
 
 
-PRESETS = {
-    "4dmatch": Preset("4dmatch", (0.45, 0.92), (0.0, 70.0)),
-    "4dlomatch": Preset("4dlomatch", (0.15, 0.45), (55.0, 150.0)),
+PRESETS: dict[str, dict] = {
+    "4dmatch": {},
+    "4dlomatch": {"overlap": (0.15, 0.45), "azimuth_offset_deg": (55.0, 150.0)},
 }
+"""Named override dicts on the :class:`Preset` defaults (the project's one preset convention,
+``nonrigid.config.build_preset``, as ``ndp.config.PRESETS`` and ``diffpcr.config.PRESETS``)."""
+
+
+def preset(name: str, **overrides) -> Preset:
+    """The preset called ``name`` (case-insensitive) with optional field overrides (``preset.name`` is the
+    lower-case name).
+
+    Raises:
+        InputError: an unknown name or field, or a value of the wrong type.
+    """
+    key = name.lower() if isinstance(name, str) else name
+    return build_preset(Preset, PRESETS, key, overrides, where="synth", name_field="name")
 
 
 def get_preset(name: str) -> Preset:
-    """The preset called ``name`` (case-insensitive); ValueError naming the choices otherwise."""
-    key = str(name).lower()
-    if key not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
-    return PRESETS[key]
+    """``preset(name)``, kept for the callers written before it (its InputError is a ValueError)."""
+    return preset(name)
 
 
 @dataclass(frozen=True)

@@ -54,10 +54,8 @@ def test_presets_and_yaml_mirrors():
     assert (ref.stop_loss, lndp.stop_loss, ref.patience_reset) == (1e-4, 1e-6, False)
     assert mixed.loss == "mixed" and mixed.w_cd > 0 and mixed.trunc_cd == 0.25
     assert preset("reference_consecutive") == ref.replace(patience_reset=True)
-    for name in ("reference", "lndp"):
-        data = yaml.safe_load((REPO / "configs" / "ndp" / f"{name}.yaml").read_text())
-        assert set(data) == set(NDPConfig().to_dict()), f"{name}.yaml must list every field"
-        assert NDPConfig.from_options(data) == preset(name)
+    # configs/ndp/*.yaml (pipeline configs generated from PRESETS): tests/nonrigid/test_presets.py
+    assert NDPConfig.from_options(preset("lndp").to_dict()) == preset("lndp")  # every field spelled out
     assert NDPConfig.from_options({"preset": "lndp", "levels": 4}).levels == 4
     with pytest.raises(InputError, match="unknown"):
         NDPConfig.from_options({"preset": "lndp", "level": 4})

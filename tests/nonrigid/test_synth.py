@@ -49,7 +49,7 @@ def quadruped():
 @pytest.mark.parametrize("family", D.FAMILIES)
 def test_pair_lands_on_deformed_target_mesh(quadruped, family, preset):
     pair, posed = make_pair(quadruped, get_preset(preset), FAST, np.random.default_rng(5), family=family)
-    lo, hi = PRESETS[preset].overlap
+    lo, hi = get_preset(preset).overlap
     assert lo <= pair.overlap < hi, f"overlap {pair.overlap:.3f} outside [{lo}, {hi})"
     assert pair.meta["family"] == family
 

@@ -1,0 +1,46 @@
+# NDP back-end preset `mixed` (ndp/config.py PRESETS):
+# landmarks (Geman-McClure, confidence-weighted) + 0.1 x truncated chamfer (docs/NDP.md).
+# A pipeline config:
+#   nonrigid run --config configs/ndp/mixed.yaml --source A --target B
+# is `--set backend.preset=mixed`.
+# Combine with --set backend.<field>=<value>, --matcher, --pruner. Generated from the code by
+#   python scripts/write_preset_configs.py
+# (tests/nonrigid/test_presets.py fails when this file is stale): edit ndp/config.py, not this file.
+#
+# Resolved NDPConfig values (* = set by the preset; the rest are the NDPConfig defaults; `seed` follows
+# the pipeline's --seed unless backend.seed is set):
+#   levels: 10  *
+#   k0: -8
+#   depth: 3
+#   width: 128
+#   output_scale: 0.001
+#   motion: se3
+#   rotation_eps: 0.0001
+#   warp_chunk: 65536
+#   lr: 0.01
+#   max_iters: 500
+#   stop_loss: 1.0e-06  *
+#   rel_tol: 0.001
+#   patience: 15
+#   patience_reset: false
+#   initial_prev_loss: 1000000.0
+#   samples: 2000
+#   seed: 0
+#   loss: mixed  *
+#   w_cd: 0.1  *
+#   trunc_cd: 0.25  *
+#   sqrt_eps: 1.0e-12
+#   landmark_loss: geman_mcclure  *
+#   landmark_scale: 0.05  *
+#   landmark_scale_adaptive: 3.0  *
+#   landmark_scale_decay: 1.0
+#   landmark_noise_factor: 0.0
+#   landmark_noise_quantile: 0.3
+#   landmark_normalize: false
+#   min_trusted_landmarks: 0
+#   trust_factor: 2.0
+#   use_confidence: true  *
+#   min_landmarks: 3
+backend:
+  name: ndp
+  preset: mixed
