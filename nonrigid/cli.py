@@ -20,27 +20,47 @@ __all__ = ["main", "build_parser"]
 log = logging.getLogger("nonrigid")
 
 
-def _common(debug_only: bool = False) -> argparse.ArgumentParser:
+_PIPELINE_OPTIONS = ("output", "config", "seed", "device", "plugins")
+"""Option groups of the commands that build a pipeline (run, eval, demo, bench)."""
+_PLUGIN_COMMAND_OPTIONS = ("output", "config", "seed", "device")
+"""Option groups handed to commands of plugin packages (``nonrigid.commands``, e.g. ``train``)."""
+
+
+def _common(*groups: str) -> argparse.ArgumentParser:
+    """A fresh parent parser with the shared options of ``groups``, so that a command accepts only what it reads
+    (argparse rejects the rest with exit code 2):
+
+    - ``output``: ``--out``, ``--quiet``, ``--debug`` (every command);
+    - ``config``: ``--config``, ``--set`` (commands that resolve a config);
+    - ``seed``: ``--seed``; ``device``: ``--device``;
+    - ``plugins``: ``--matcher``, ``--pruner``, ``--backend`` (commands that build a pipeline).
+    """
+    unknown = set(groups) - set(_PIPELINE_OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown option group(s) {sorted(unknown)}; known: {', '.join(_PIPELINE_OPTIONS)}")
     parent = argparse.ArgumentParser(add_help=False)
-    parent.add_argument("--quiet", action="store_true", help="no progress bars or summaries")
-    parent.add_argument("--debug", action="store_true", help="show tracebacks")
-    if debug_only:
-        return parent
-    parent.add_argument("--out", default=None, help="output folder")
-    parent.add_argument("--config", default=None, help="YAML config file (merged over the defaults)")
-    parent.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, dotted keys, e.g. backend.levels=9 (repeatable)")
-    parent.add_argument("--matcher", default=None, help="matcher plugin (none, gt, lepard-file, ...)")
-    parent.add_argument("--pruner", default=None,
-                        help="correspondence pruner run between match and deform (consistency, none)")
-    parent.add_argument("--backend", default=None, help="back-end plugin (ndp, rigid, identity, idw)")
-    parent.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
-    parent.add_argument("--device", default=None, help="cpu or cuda")
+    if "output" in groups:
+        parent.add_argument("--quiet", action="store_true", help="no progress bars or summaries")
+        parent.add_argument("--debug", action="store_true", help="show tracebacks")
+        parent.add_argument("--out", default=None, help="output folder")
+    if "config" in groups:
+        parent.add_argument("--config", default=None, help="YAML config file (merged over the defaults)")
+        parent.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                            help="override a config value, dotted keys, e.g. backend.levels=9 (repeatable)")
+    if "plugins" in groups:
+        parent.add_argument("--matcher", default=None, help="matcher plugin (none, gt, lepard-file, ...)")
+        parent.add_argument("--pruner", default=None,
+                            help="correspondence pruner run between match and deform (consistency, none)")
+        parent.add_argument("--backend", default=None, help="back-end plugin (ndp, rigid, identity, idw)")
+    if "seed" in groups:
+        parent.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    if "device" in groups:
+        parent.add_argument("--device", default=None, help="cpu or cuda")
     return parent
 
 
 def build_parser() -> argparse.ArgumentParser:
-    common = _common()
+    common = _common(*_PIPELINE_OPTIONS)
     parser = argparse.ArgumentParser(prog="nonrigid", description="Non-rigid point cloud and mesh registration.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="command")
 
@@ -53,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target", help="target mesh or cloud")
     p.add_argument("--pair", help="a 4DMatch .npz pair instead of --source/--target (seeded as eval seeds it)")
     p.add_argument("--out-mesh", default=None, help="name of the warped mesh file: .ply (default), .obj, .glb")
+    p.add_argument("--units", default=None, choices=["auto", "m", "cm", "mm"],
+                   help="units of --source/--target (default auto: metres unless the size says cm or mm; "
+                        "outputs stay in these units, metrics are in metres; a --pair .npz is metres)")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.set_defaults(func=cmd_run)
 
@@ -69,14 +92,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "shards' --data, --manifest, --limit and config options)")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("filter", parents=[common], help="4DMatch-F: drop near-rigid pairs")
+    p = sub.add_parser("filter", parents=[_common("output")], help="4DMatch-F: drop near-rigid pairs")
     p.add_argument("--data", required=True, help="folder, glob or .npz of 4DMatch pairs")
     p.add_argument("--stat", default=None, choices=["mean", "median", "p90"], help="residual statistic")
     p.add_argument("--threshold", type=float, default=None, help="keep a pair when stat >= this (metres)")
     p.add_argument("--manifest", default=None, help="explicit list of pair names: keep exactly these")
     p.set_defaults(func=cmd_filter)
 
-    p = sub.add_parser("warp", parents=[common], help="apply a saved deformation to points or a mesh")
+    p = sub.add_parser("warp", parents=[_common("output", "device")],
+                       help="apply a saved deformation to points or a mesh")
     p.add_argument("--deformation", required=True, help="deformation.pt written by run")
     p.add_argument("--input", required=True, help="mesh or cloud to warp")
     p.add_argument("--output", default=None, help="output file (default: <out>/warped_<input name>)")
@@ -99,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .synth.cli import register as register_synth
 
-    register_synth(sub, [_common()])
+    register_synth(sub, [_common("output", "seed")])
     _register_plugin_commands(sub)
     return parser
 
@@ -107,8 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
 def _register_plugin_commands(sub) -> None:
     """Commands contributed by plugin packages (``nonrigid.commands`` entry points, e.g. ``train``).
 
-    Each entry point is ``register(subparsers, parents)`` (parents: the common option parsers) and
-    adds its own sub-parser with a ``func(args) -> int`` default. A plugin that fails to import is reported, not fatal.
+    Each entry point is ``register(subparsers, parents)`` (parents: parsers with the shared options a plugin
+    command may read: ``--out --quiet --debug --config --set --seed --device``; one that builds a pipeline adds
+    ``--matcher``/``--pruner``/``--backend`` itself) and adds its own sub-parser with a ``func(args) -> int``
+    default. A plugin that fails to import is reported, not fatal.
     """
     from importlib import metadata
 
@@ -119,7 +145,7 @@ def _register_plugin_commands(sub) -> None:
             p = sub.add_parser(ep.name, help=f"(unavailable: {exc})")
             p.set_defaults(func=lambda args, exc=exc, name=ep.name: _unavailable(name, exc))
             continue
-        register(sub, [_common()])  # a fresh parent each: argparse's resolve handler mutates it
+        register(sub, [_common(*_PLUGIN_COMMAND_OPTIONS)])  # a fresh parent each: argparse's resolve mutates it
 
 
 def _register_bench_options(parser) -> None:
@@ -198,6 +224,8 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
 
 def cmd_run(args) -> int:
     config = _config(args)
+    if args.units is not None:
+        config["normalize"] = {**config["normalize"], "units": args.units}
     out = Path(args.out or "out/run")
     if args.out_mesh is not None and Path(args.out_mesh).name != args.out_mesh:
         raise InputError("--out-mesh", "give a file name; the folder is --out")
