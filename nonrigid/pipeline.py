@@ -68,6 +68,10 @@ DEFAULT_CONFIG: dict = {
     "seed": 0,
     "device": "cpu",
     "io": {"max_points": 30000, "gt": "auto"},
+    # Units and pose (nonrigid/normalize.py, nonrigid/pose.py): both leave a pair in metres and in pose
+    # exactly as it is; a 4DMatch .npz pair is metres and skips the rigid initialisation by default.
+    "normalize": {"units": "auto"},
+    "rigid_init": {"method": "default"},
     "eval": {},
     "export": {},
 }
@@ -145,6 +149,11 @@ def resolve_config(
         raise InputError("--seed", f"expected an integer, got {config['seed']!r}")
     # Type-check the pipeline's own sections now, so bad values fail before any work.
     build_dataclass(IOConfig, config["io"], "io")
+    from .normalize import NormalizeConfig
+    from .pose import RigidInitConfig
+
+    build_dataclass(NormalizeConfig, config["normalize"], "normalize")
+    build_dataclass(RigidInitConfig, config["rigid_init"], "rigid_init")
     build_dataclass(EvalConfig, config["eval"], "eval")
     build_dataclass(ExportConfig, config["export"], "export")
     return config
@@ -214,15 +223,98 @@ class Pipeline:
 
     def _match_and_register(self, pair: PointCloudPair, seed: int | None) -> RegistrationResult:
         seed = self.config["seed"] if seed is None else seed
-        torch.manual_seed(seed)
         pair = pair.to(self.device)
+        frame, timings = self._frame(pair, seed)
+        if frame["scale"] == 1.0 and frame["pose"] is None:  # already in the models' frame: exactly as before
+            result, _ = self._match_then_register(pair, seed, timings)
+            result.diagnostics.update(frame["diagnostics"])
+            return result
+        from .normalize import move_target, scale_pair
+
+        inner = scale_pair(pair, frame["scale"])
+        if frame["pose"] is not None:
+            inner = move_target(inner, *frame["pose"])
+        return self._to_user_frame(pair, *self._match_then_register(inner, seed, timings), frame)
+
+    def _frame(self, pair: PointCloudPair, seed: int) -> tuple[dict, dict]:
+        """The normalise and rigid-init stages: ``({"scale", "metres_per_unit", "pose", "diagnostics"}, timings)``.
+
+        ``pose`` is None or (R, t) with target ≈ R · source + t in the scaled frame (nonrigid/normalize.py,
+        nonrigid/pose.py).
+        """
+        from .normalize import NormalizeConfig, UNIT_SCALES, largest_side, resolve_units, scale_pair
+        from .pose import RigidInitConfig, rigid_init
+
+        metric_file = pair.meta.get("format") == "4dmatch"
+        t0 = time.perf_counter()
+        units = resolve_units(largest_side(pair.src), build_dataclass(NormalizeConfig, self.config["normalize"],
+                                                                      "normalize"), metric_file=metric_file)
+        timings = {"normalize": time.perf_counter() - t0}
+        rigid_cfg = build_dataclass(RigidInitConfig, self.config["rigid_init"], "rigid_init")
+        method = rigid_cfg.method if rigid_cfg.method != "default" else ("none" if metric_file else "auto")
+        t0 = time.perf_counter()
+        scaled = scale_pair(pair, units["scale"])
+        pose, rigid_diag = rigid_init(scaled.src, scaled.tgt, rigid_cfg, seed=seed, method=method)
+        timings["rigid_init"] = time.perf_counter() - t0
+        frame = {"scale": units["scale"], "metres_per_unit": UNIT_SCALES[units["units"]], "pose": pose,
+                 "diagnostics": {"normalize": units, "rigid_init": rigid_diag}}
+        return frame, timings
+
+    def _to_user_frame(self, pair: PointCloudPair, inner: RegistrationResult, raw: Optional[Correspondences],
+                       frame: dict) -> RegistrationResult:
+        """The result of the fit in the internal frame, as the user's: deformation, flow, correspondences and
+        metrics (in metres, against the user pair's own ground truth)."""
+        from .metrics import chamfer_l1
+        from .normalize import FramedDeformation, scale_pair
+
+        scale = frame["scale"]
+        rot, trans = frame["pose"] if frame["pose"] is not None else (torch.eye(3), torch.zeros(3))
+        deformation = FramedDeformation(inner.deformation, scale, rot.to(pair.src), trans.to(pair.src))
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            flow = deformation.warp(pair.src) - pair.src
+        timings = dict(inner.timings)
+        timings["interpolate"] = timings.get("interpolate", 0.0) + time.perf_counter() - t0
+        if not torch.isfinite(flow).all():
+            raise NumericalError("interpolate", f"{pair.name}: the fitted deformation produced non-finite flow")
+
+        def to_user(corr: Correspondences) -> Correspondences:
+            r, t = rot.to(corr.tgt_points), trans.to(corr.tgt_points)
+            return Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points / scale,
+                                   (corr.tgt_points @ r.T + t) / scale, corr.confidence, dict(corr.meta))
+
+        kept_user = to_user(inner.correspondences)
+        t0 = time.perf_counter()
+        mpu = frame["metres_per_unit"]
+        metric_pair = scale_pair(pair, mpu)
+        metrics = None
+        if inner.metrics is not None:
+            metrics = evaluate(metric_pair, flow * mpu, None, self.eval_cfg)
+            if raw is not None:
+                metrics.update(correspondence_metrics(metric_pair, _scaled(to_user(raw), mpu), self.eval_cfg))
+                metrics["pruned"] = correspondence_metrics(metric_pair, _scaled(kept_user, mpu), self.eval_cfg)
+            else:
+                metrics.update({"IR": None, "NFMR": None, "num_correspondences": 0})
+        timings["evaluate"] = timings.get("evaluate", 0.0) + time.perf_counter() - t0
+        diagnostics = dict(inner.diagnostics)
+        diagnostics.update(frame["diagnostics"])
+        diagnostics["chamfer_before"] = float(chamfer_l1(metric_pair.src, metric_pair.tgt))
+        diagnostics["chamfer_after"] = float(chamfer_l1(metric_pair.src + flow * mpu, metric_pair.tgt))
+        return RegistrationResult(pair=pair, correspondences=kept_user, deformation=deformation, flow=flow,
+                                  metrics=metrics, timings=timings, diagnostics=diagnostics)
+
+    def _match_then_register(self, pair: PointCloudPair, seed: int,
+                             timings: dict) -> tuple[RegistrationResult, Optional[Correspondences]]:
+        """match → prune → deform → ... on ``pair``: (the result, the matcher's raw correspondences or None)."""
+        torch.manual_seed(seed)
         t0 = time.perf_counter()
         with torch.no_grad():
             corr = self.matcher.match(pair)
         synchronize(self.device)
         match_seconds = time.perf_counter() - t0
         uses_matches = getattr(self.matcher, "produces_matches", True)
-        return self._register(pair, corr if uses_matches else None, seed, timings={"match": match_seconds})
+        raw = corr if uses_matches else None
+        return self._register(pair, raw, seed, timings={**timings, "match": match_seconds}), raw
 
     def _register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None,
                   timings: Optional[dict]) -> RegistrationResult:
@@ -277,6 +369,13 @@ class Pipeline:
         diagnostics["chamfer_after"] = float(chamfer_l1(pair.src + flow, pair.tgt))
         return RegistrationResult(pair=pair, correspondences=corr, deformation=deformation, flow=flow,
                                   metrics=metrics, timings=timings, diagnostics=diagnostics)
+
+
+def _scaled(corr: Correspondences, factor: float) -> Correspondences:
+    if factor == 1.0:
+        return corr
+    return Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points * factor, corr.tgt_points * factor,
+                           corr.confidence, dict(corr.meta))
 
 
 def _check_finite_correspondences(corr: Correspondences) -> None:
