@@ -33,11 +33,11 @@ from typing import Optional
 
 from .errors import InputError, NumericalError
 from .fourdmatch import find_pairs, manifest_hash, read_manifest, select_by_manifest
-from .fsutil import LOCK_NAME, folder_lock, write_json, write_text
+from .fsutil import LOCK_NAME, append_jsonl, folder_lock, write_json, write_text
 from .metrics import mean_over_pairs
 from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
-__all__ = ["read_results", "append_result", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
+__all__ = ["read_results", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
            "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
@@ -62,14 +62,6 @@ def read_results(path: Path) -> list[dict]:
         with open(path, "r+b") as fh:
             fh.truncate(good_bytes)
     return rows
-
-
-def append_result(path: Path, row: dict) -> None:
-    line = json.dumps(row, sort_keys=False) + "\n"
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(line)
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 HEADLINE_RULE = ("mean over pairs; a failed pair counts as the identity deformation (zero flow); pairs without "
@@ -253,7 +245,7 @@ def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry
         if row["status"] != "ok":  # scored as the identity in the summary's headline (None: unscorable)
             row["identity_metrics"] = _identity_metrics_or_none(pair, pipeline.eval_cfg)
         row["wall_s"] = time.perf_counter() - t0
-        append_result(results_path, row)
+        append_jsonl(results_path, row)
         if row["status"] == "ok" and row.get("EPE") is not None:
             bar.set_postfix(EPE=f"{row['EPE']:.4f}")
     rows = [r for r in read_results(results_path) if r["pair"] in wanted]
