@@ -25,7 +25,7 @@ from nonrigid.metrics import coarse_gt_target, inlier_ratio
 from nonrigid.types import PointCloudPair
 from nonrigid.viz import _IMAGE_FORMATS, _image_path, _numpy, _point_size, _view, check_offscreen_rendering
 
-from diffpcr.model import DiffPCR, encode_pair, extract_correspondences, inference
+from diffpcr.model import DiffPCR, sample_and_extract
 
 __all__ = ["plot_metric_vs_steps", "render_sampling_steps", "INLIER_COLOR", "OUTLIER_COLOR", "CLOUD_COLOR"]
 
@@ -172,14 +172,14 @@ def render_sampling_steps(
     ``sampling_steps``).
 
     Shown step 0 is the Lepard head's matrix (what the ``oneshot`` matcher uses); shown step k ≥ 1 is the Ê_0
-    predicted by the k-th denoiser call of one ``steps``-step DDIM trajectory (``DiffPCR.sample`` with
-    ``return_trajectory``). The clouds are capped, the batch built and the generators seeded as in
-    ``model.match_pair``, so step 0 gives the matches of ``match_pair(model, pair, steps=0, seed=seed)`` and step
-    ``steps`` those of ``match_pair(model, pair, steps=steps, init=init, seed=seed)`` (except with
-    ``sampler.compat_official``, whose final matrix is sigmoid(E^0) rather than the last Ê_0). Matches are
-    extracted with ``model.cfg.correspondence`` (threshold, mutual); a match is an inlier when the ground-truth
+    predicted by the k-th denoiser call of one ``steps``-step DDIM trajectory: ``diffpcr.model.sample_and_extract``
+    with ``trajectory=True``, the path every matcher takes, so step 0 gives the matches of
+    ``match_pair(model, pair, steps=0, seed=seed)`` and step ``steps`` those of
+    ``match_pair(model, pair, steps=steps, init=init, seed=seed)`` (except with ``sampler.compat_official``,
+    whose final matrix is sigmoid(E^0) rather than the last Ê_0). Matches are extracted with
+    ``model.cfg.correspondence`` (threshold, mutual); a match is an inlier when the ground-truth
     warp of its source superpoint lies within ``thresh`` of its target superpoint (``coarse_gt_target``, as
-    ``diffpcr.train.matcher_metrics``), and IR is ``nonrigid.metrics.inlier_ratio`` (0 below 3 matches).
+    ``nonrigid.pipeline.correspondence_metrics``), and IR is ``nonrigid.metrics.inlier_ratio`` (0 below 3 matches).
 
     Each panel shows the source cloud and the target cloud (shifted along +x past the source's bounding box plus
     a margin) as light grey points, inlier matches as green lines and outliers as red ones, titled with the
@@ -215,25 +215,13 @@ def render_sampling_steps(
     path = _image_path(out)
     check_offscreen_rendering()  # fail before the network runs, and never let VTK crash the process
 
-    cfg = model.cfg
-    threshold, mutual = cfg.correspondence.threshold, cfg.correspondence.mutual
-    # encode_pair is match_pair's first half: the step-0 and step-S panels are its matches.
-    coarse, dev_gen = encode_pair(model, pair, cfg.backbone.max_points, seed)
-    with inference(model):
-        lepard = model.lepard(coarse).matrix  # (1, N, M)
-        trajectory = ()
-        if any(k > 0 for k in shown):
-            trajectory = model.sample(coarse, steps=steps, init=init, generator=dev_gen,
-                                      return_trajectory=True).trajectory
-
-    n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
-    src_nodes, tgt_nodes = coarse.src_points[0, :n], coarse.tgt_points[0, :m]
+    # only the Lepard matrix when step 0 is all that is shown
+    match = sample_and_extract(model, pair, steps=steps if any(k > 0 for k in shown) else 0, init=init, seed=seed,
+                               trajectory=True)
     rot, trans = pair.gt_rigid()
     panels = []  # (k, src superpoints (K, 3), tgt superpoints (K, 3), inlier (K,) bool, IR)
     for k in shown:
-        matrix = lepard if k == 0 else trajectory[k - 1]
-        corr = extract_correspondences(matrix[0, :n, :m], src_nodes, tgt_nodes, pair.src, pair.tgt, threshold,
-                                       mutual)
+        corr = match.correspondences_at(k)
         gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
         ir = inlier_ratio(corr.src_points, corr.tgt_points, gt_tgt, thresh=thresh)
         err = (gt_tgt.double() - corr.tgt_points.to(gt_tgt).double()).norm(dim=-1)

@@ -33,7 +33,7 @@ from nonrigid.io import pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
 
 from .config import SamplerConfig
-from .model import DiffPCR, load_model, match_pair
+from .model import DiffPCR, load_model, sample_and_extract
 
 __all__ = ["SHIPPED_WEIGHTS", "MatcherOptions", "default_weights", "DiffPCRMatcher", "OneShotMatcher"]
 
@@ -130,9 +130,10 @@ class DiffPCRMatcher:
         Deterministic for (seed, pair name): the point subset, E^T and the σz terms come from that seed.
         """
         seed = pair_seed(pair.name, self.seed)
-        corr = match_pair(self.model, pair, steps=self._steps(), eta=self.sampler.eta, init=self.sampler.init,
-                          start_step=self.sampler.start_step, threshold=self.threshold, mutual=self.mutual,
-                          max_points=self.max_points, seed=seed, matcher=self.name)
+        corr = sample_and_extract(self.model, pair, steps=self._steps(), eta=self.sampler.eta,
+                                  init=self.sampler.init, start_step=self.sampler.start_step,
+                                  threshold=self.threshold, mutual=self.mutual, max_points=self.max_points,
+                                  seed=seed, matcher=self.name).correspondences
         corr.meta["weights"] = str(self.weights)
         corr.meta["weights_sha256"] = self.weights_sha256
         return corr

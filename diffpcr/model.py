@@ -11,6 +11,9 @@ objective, DDIM sampling, correspondence extraction and checkpoints.
   The denoiser's input transform is the identity in training and sampling alike (§R12 #2; the module is built
   that way, ``Denoiser.project_input``), so nothing here switches it.
 - ``extract_correspondences`` (§R11): mutual nearest neighbours of the final matrix above a threshold (0.2).
+- ``sample_and_extract``: the one inference path of a pair (cap, encode, sample, extract), used by the matcher
+  plugins, training's validation (``match_pair``), the results page, the figures and the ablation; it returns the
+  per-step matrices and the encode / sampling seconds on request, so no caller needs a second path.
 - Checkpoints hold tensors and plain Python values only (``torch.load(weights_only=True)`` reads them) and the
   config as ``config.to_dict``; the neighbour limits K_l travel inside it and are never recomputed at test time.
 """
@@ -20,13 +23,16 @@ from __future__ import annotations
 import contextlib
 import numbers
 import os
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import torch
 from torch import nn
 
+from nonrigid.devices import synchronize
 from nonrigid.errors import InputError
 from nonrigid.ops.knn import knn
 from nonrigid.types import Correspondences, PointCloudPair
@@ -49,6 +55,8 @@ __all__ = [
     "prepare_clouds",
     "inference",
     "encode_pair",
+    "PairMatch",
+    "sample_and_extract",
     "match_pair",
     "needs_find_unused_parameters",
     "CHECKPOINT_FORMAT",
@@ -327,8 +335,8 @@ def inference(model: DiffPCR):
 def encode_pair(model: DiffPCR, pair: PointCloudPair, max_points: int, seed: int
                 ) -> tuple[CoarseFeatures, torch.Generator]:
     """The clouds capped at ``max_points`` (a CPU generator seeded with ``seed``), encoded without gradient, and
-    the generator on the model's device (seeded with ``seed``) that ``match_pair`` then samples with:
-    (coarse features, device generator). Every single-pair path uses it, so their matches agree."""
+    a generator on the model's device seeded with ``seed``, in the state ``sample_and_extract`` samples with:
+    (coarse features, device generator). ``sample_and_extract`` encodes with it (its first half)."""
     cpu_gen = torch.Generator().manual_seed(int(seed))
     src, tgt = prepare_clouds(pair, int(max_points), cpu_gen)
     dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
@@ -337,7 +345,44 @@ def encode_pair(model: DiffPCR, pair: PointCloudPair, max_points: int, seed: int
     return coarse, dev_gen
 
 
-def match_pair(
+@dataclass
+class PairMatch:
+    """What :func:`sample_and_extract` returns for one pair.
+
+    correspondences: the matches (``Correspondences`` on ``pair.src``'s device; ``meta`` names the matcher, steps,
+        eta, init, threshold, mutual, superpoint counts and preset).
+    coarse: the encoded pair (``CoarseFeatures``, a batch of one): pass it back as ``coarse=`` to sample another
+        setting of the same pair (same ``max_points`` and ``seed``) without encoding it again.
+    matrix: (N, M) the final matrix over the valid superpoints (``SampleResult.matrix`` without padding).
+    trajectory: with ``trajectory=True``, S + 1 matrices (N, M): index 0 the Lepard head's matrix (what
+        ``oneshot`` matches), index k ≥ 1 the Ê_0 of the k-th denoiser call (the last is ``matrix`` except with
+        ``sampler.compat_official``, whose output is sigmoid(E^0)); else None.
+    steps: S, the number of denoiser calls.
+    encode_s: seconds spent capping, batching and encoding (0.0 when ``coarse`` was given).
+    sample_s: seconds spent sampling and extracting ``correspondences``. Both clocks are read after the device
+        finished its queued work (``nonrigid.devices.synchronize``).
+    """
+
+    correspondences: Correspondences
+    coarse: CoarseFeatures
+    matrix: torch.Tensor
+    trajectory: Optional[tuple]
+    steps: int
+    encode_s: float
+    sample_s: float
+    _extract: Callable[[torch.Tensor, Optional[dict]], Correspondences] = field(repr=False, compare=False)
+
+    def correspondences_at(self, step: int) -> Correspondences:
+        """The matches of trajectory step ``step`` (0 = the Lepard head's matrix), extracted with the same
+        threshold, mutual rule and clouds as ``correspondences``; needs ``trajectory=True``."""
+        if self.trajectory is None:
+            raise ValueError("correspondences_at needs sample_and_extract(..., trajectory=True)")
+        if not 0 <= int(step) < len(self.trajectory):
+            raise ValueError(f"step must lie in [0, {len(self.trajectory) - 1}], got {step}")
+        return self._extract(self.trajectory[int(step)], {**self.correspondences.meta, "trajectory_step": int(step)})
+
+
+def sample_and_extract(
     model: DiffPCR,
     pair: PointCloudPair,
     *,
@@ -350,20 +395,57 @@ def match_pair(
     max_points: Optional[int] = None,
     seed: int = 0,
     matcher: str = "diffpcr",
-) -> Correspondences:
-    """Correspondences of one pair: cap the clouds, build the batch, encode, sample, extract (no gradient).
+    coarse: Optional[CoarseFeatures] = None,
+    trajectory: bool = False,
+) -> PairMatch:
+    """Correspondences of one pair: cap the clouds, build the batch, encode, sample, extract (no gradient, eval
+    mode; the model's training flag is restored). The one inference path of a pair.
 
     Arguments left None come from ``model.cfg`` (sampler, correspondence, backbone.max_points). ``seed`` fixes the
     subsampling (a CPU generator) and E^T / σz (a generator on the model's device): same seed, same output.
+
+    Args:
+        model, pair: the network and the pair (``pair.src`` (P, 3), ``pair.tgt`` (Q, 3); indices refer to them).
+        steps, eta, init, start_step: the sampler (``DiffPCR.sample``); steps = 0 is the Lepard matrix.
+        threshold, mutual: the selection rule (``extract_correspondences``).
+        max_points, seed: the cap per cloud and the seed.
+        matcher: the name recorded in the correspondences' ``meta``.
+        coarse: the pair already encoded (``PairMatch.coarse`` of an earlier call with the same ``max_points``
+            and ``seed``): skips capping and encoding, the sampler is seeded as if it had encoded.
+        trajectory: also return every step's matrix (``PairMatch.trajectory``, ``PairMatch.correspondences_at``).
+
+    Returns:
+        PairMatch (see its fields).
     """
     cfg = model.cfg
     threshold = cfg.correspondence.threshold if threshold is None else float(threshold)
     mutual = cfg.correspondence.mutual if mutual is None else bool(mutual)
     max_points = cfg.backbone.max_points if max_points is None else int(max_points)
-    coarse, dev_gen = encode_pair(model, pair, max_points, seed)
-    with inference(model):
-        result = model.sample(coarse, steps=steps, eta=eta, init=init, generator=dev_gen, start_step=start_step)
+    encode_s = 0.0
+    if coarse is None:
+        t0 = time.perf_counter()
+        coarse, _ = encode_pair(model, pair, max_points, seed)
+        synchronize(model.device)
+        encode_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))  # as encode_pair's: fresh per call
     n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
+    src_nodes, tgt_nodes = coarse.src_points[0, :n], coarse.tgt_points[0, :m]
+
+    def extract(matrix: torch.Tensor, meta: Optional[dict]) -> Correspondences:
+        return extract_correspondences(matrix, src_nodes, tgt_nodes, pair.src, pair.tgt, threshold, mutual, meta)
+
+    with inference(model):
+        result = model.sample(coarse, steps=steps, eta=eta, init=init, generator=dev_gen, start_step=start_step,
+                              return_trajectory=trajectory)
+        matrices = None
+        if trajectory:
+            if result.steps == 0:
+                matrices = (result.matrix,)
+            else:
+                lepard = result.initial if result.initial is not None else model.lepard(coarse)
+                matrices = (lepard.matrix, *result.trajectory)
+            matrices = tuple(e[0, :n, :m] for e in matrices)
     sc = cfg.sampler
     used_steps = result.steps
     meta = {
@@ -376,8 +458,15 @@ def match_pair(
         "num_superpoints": {"src": n, "tgt": m},
         "preset": cfg.preset,
     }
-    return extract_correspondences(result.matrix[0, :n, :m], coarse.src_points[0, :n], coarse.tgt_points[0, :m],
-                                   pair.src, pair.tgt, threshold, mutual, meta)
+    matrix = result.matrix[0, :n, :m]
+    corr = extract(matrix, meta)
+    synchronize(model.device)
+    return PairMatch(corr, coarse, matrix, matrices, used_steps, encode_s, time.perf_counter() - t0, extract)
+
+
+def match_pair(model: DiffPCR, pair: PointCloudPair, **options) -> Correspondences:
+    """``sample_and_extract(model, pair, **options).correspondences``: the matches alone (same keyword arguments)."""
+    return sample_and_extract(model, pair, **options).correspondences
 
 
 # ---------------------------------------------------------------------------------------------------------------
