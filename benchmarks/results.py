@@ -50,11 +50,13 @@ from typing import Optional
 import numpy as np
 import torch
 
+from nonrigid.config import build_dataclass
 from nonrigid.devices import synchronize
 from nonrigid.errors import InputError
-from nonrigid.evaluation import read_results
+from nonrigid.evaluation import identity_metrics_or_none, read_results
 from nonrigid.fsutil import append_jsonl, file_sha256, to_plain, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
+from nonrigid.pipeline import EvalConfig, correspondence_metrics
 
 __all__ = [
     "SECTIONS",
@@ -356,6 +358,7 @@ class _Run:
         self.cache = RowCache(opts.cache)
         self.device = torch.device(opts.config["device"])
         self.seed = int(opts.config["seed"])
+        self.eval_cfg = build_dataclass(EvalConfig, opts.config["eval"], "eval")  # scores the matcher rows
         self.weights_sha = file_sha256(opts.weights)
         self.ablation_sha = file_sha256(opts.ablation_weights) if opts.ablation_weights else None
         self.version = __version__
@@ -408,9 +411,11 @@ def _sample_and_extract(model, coarse, pair, setting: MatcherSetting, seed: int,
 
 
 def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: list[MatcherSetting]) -> list[dict]:
-    """One row per (pair, setting): IR, NFMR (%), num_correspondences, seconds (encode + sample + extract)."""
-    from diffpcr.train import matcher_metrics
+    """One row per (pair, setting): IR, NFMR (%), num_correspondences, seconds (encode + sample + extract).
 
+    IR / NFMR come from ``nonrigid.pipeline.correspondence_metrics`` with the config's ``eval`` section, as
+    ``nonrigid eval`` and training's validation score matches; that section is part of each row's cache key.
+    """
     rows = []
     for src in pairs:
         keys = {}
@@ -420,7 +425,8 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
             keys[s.key] = _key(kind="matcher", dataset=dataset, pair=src.name, pair_sha=src.digest,
                                setting=dataclasses.asdict(s),
                                weights=run.ablation_sha if s.ablation else run.weights_sha,
-                               seed=run.seed, device=str(run.device), io=run.opts.config["io"])
+                               seed=run.seed, device=str(run.device), io=run.opts.config["io"],
+                               eval=run.opts.config["eval"])
         cached = {k: run.cache.get(key) for k, key in keys.items()}
         todo = [s for s in settings if s.key in keys and cached[s.key] is None]
         pair = run.load(src).to(run.device) if todo else None
@@ -440,8 +446,8 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
                     encoded[s.ablation] = _encode(model, pair, seed, run.device)
                 coarse, encode_s = encoded[s.ablation]
                 corr, sample_s = _sample_and_extract(model, coarse, pair, s, seed, run.device)
-                row.update(status="ok", **matcher_metrics(pair, corr), encode_s=encode_s, sample_s=sample_s,
-                           seconds=encode_s + sample_s)
+                row.update(status="ok", **correspondence_metrics(pair, corr, run.eval_cfg), encode_s=encode_s,
+                           sample_s=sample_s, seconds=encode_s + sample_s)
             except Exception as exc:  # one bad pair must not stop the page
                 row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                            traceback=traceback.format_exc(limit=3))
@@ -517,6 +523,7 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
                 rows.append(row)
                 continue
             t0 = time.perf_counter()
+            pair = None
             try:
                 pair = run.load(src)
                 result = pipeline.run(pair, seed=pair_run_seed(src.name, run.seed))
@@ -532,9 +539,10 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
                     flow_dir = run.cache.folder / "flows"
                     flow_dir.mkdir(exist_ok=True)
                     np.save(flow_dir / f"{keys[src.name]}.npy", result.flow.detach().cpu().numpy())
-            except Exception as exc:  # recorded, not fatal: as eval does
+            except Exception as exc:  # recorded, not fatal: as eval does, and scored as the identity
                 row.update(status="error", error=f"{type(exc).__name__}: {exc}",
-                           traceback=traceback.format_exc(limit=3))
+                           traceback=traceback.format_exc(limit=3),
+                           identity_metrics=identity_metrics_or_none(pair, run.eval_cfg))
             row["wall_s"] = time.perf_counter() - t0
             rows.append(run.cache.put(row))
             if row["status"] == "ok":
@@ -548,13 +556,22 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
 
 # ------------------------------------------------------------------------------------------------- aggregation
 def _summary_of(rows: list[dict]) -> dict:
-    """Means over the pairs whose row is ok (``nonrigid.metrics.aggregate``), plus pair / failure counts."""
+    """Means over pairs (``nonrigid.metrics.aggregate``) with ``eval``'s headline rule: a pipeline row that
+    failed counts as the identity deformation in EPE / AccS / AccR / Outlier (``identity_metrics``), and
+    ``successful_only`` keeps the means over the rows that succeeded; plus pair / failure counts."""
     from nonrigid.metrics import aggregate
 
     ok = [r for r in rows if r.get("status") == "ok"]
     keep = ("EPE", "AccS", "AccR", "Outlier", "vis", "occ", "IR", "NFMR", "num_correspondences", "kept", "seconds",
             "chamfer_before", "chamfer_after")
     summary = aggregate([{k: r.get(k) for k in keep} for r in ok]) if ok else {}
+    as_identity = [r["identity_metrics"] for r in rows if r.get("status") == "error" and r.get("identity_metrics")]
+    if as_identity:
+        headline = ("EPE", "AccS", "AccR", "Outlier", "vis", "occ")
+        summary["successful_only"] = {k: summary.get(k) for k in headline}
+        scored = [{k: r.get(k) for k in headline} for r in ok] + [{k: m.get(k) for k in headline} for m in as_identity]
+        summary.update(aggregate(scored))
+        summary["failed_as_identity"] = len(as_identity)
     summary["pairs"] = len(ok)
     summary["failed"] = sum(r.get("status") == "error" for r in rows)
     summary["fallbacks"] = sum(1 for r in ok if r.get("fallback"))
@@ -991,6 +1008,9 @@ def _pipeline_lines(pipeline: dict, with_gt: bool) -> list[str]:
             lines.append(f"| {label} | {summary['unavailable']} |" + " |" * (7 if with_gt else 4))
             continue
         failed = f" ({summary['failed']} failed)" if summary.get("failed") else ""
+        if summary.get("failed_as_identity"):
+            failed = (f" ({summary['failed']} failed, {summary['failed_as_identity']} scored as the identity; "
+                      f"successful only: EPE {summary['successful_only']['EPE']:.4f} m)")
         if with_gt:
             lines.append(f"| {label} | {_subset_cell(summary, 'full')} | {_subset_cell(summary, 'vis')} | "
                          f"{_subset_cell(summary, 'occ')} | {_cell(summary, 'IR')} | {_cell(summary, 'NFMR')} | "
@@ -1068,6 +1088,7 @@ def render_page(results: dict) -> str:
     for warning in results.get("warnings", []):
         lines += [f"> {warning}", ""]
 
+    match_thresh = (results.get("eval") or {}).get("match_thresh", EvalConfig().match_thresh)
     for name in SECTIONS:
         section = results["sections"].get(name) or {"status": "skipped", "reason": "not run", "title": _TITLES[name]}
         lines += [f"## {section['title']}", ""]
@@ -1090,8 +1111,8 @@ def render_page(results: dict) -> str:
         if section.get("matcher"):
             lines += ["### Matcher", "",
                       "Correspondences of the network alone (coarse superpoint matches, mutual, above the checkpoint's "
-                      "threshold): IR and NFMR at 0.04 m (docs/EVALUATION.md). Seconds = encode + sampling + "
-                      "extraction.", ""]
+                      f"threshold): IR and NFMR at {match_thresh:g} m (docs/EVALUATION.md). Seconds = encode + "
+                      "sampling + extraction.", ""]
             lines += _matcher_lines(section["matcher"]) + [""]
         with_gt = name != "moose"
         lines += ["### Pipeline", "",
@@ -1172,6 +1193,7 @@ def run_results(args) -> int:
         "ablation_weights": ablation,
         "warnings": _warnings(weights, ablation, sections),
         "sections": sections,
+        "eval": dataclasses.asdict(run.eval_cfg),  # the thresholds of IR / NFMR (the config's eval section)
     }
     results["figures"] = {"steps": _plot_steps(run, sections),
                           "sampling_steps": _sampling_figure(run, sections,

@@ -15,11 +15,15 @@
 - Randomness: the model is initialised from ``train.seed``; the epoch order is DistributedSampler(seed, epoch); each
   sample's augmentation is a function of (seed, epoch, index); t and ε of step k are drawn from a generator seeded
   by (seed, rank, k). A resumed run therefore repeats exactly what the uninterrupted run would have done.
-- Outputs in RUN_DIR (rank 0 only): ``config.yaml`` (resolved, with the limits), ``train_log.jsonl`` (one row per
-  step: step, epoch, losses, lr, grad_norm, skipped, seconds), ``val_log.jsonl`` (one row per validation: IR,
-  NFMR in %), ``last.pt`` (every epoch, every ``--save-every`` steps and at the end) and ``best.pt`` (highest
-  validation IR + NFMR), written atomically. Checkpoints hold model, optimizer, scheduler, config, neighbour
-  limits, epoch/step and RNG states, as tensors and plain values (``torch.load(weights_only=True)``).
+- Outputs in RUN_DIR (rank 0 only): ``config.yaml`` (resolved, with the limits and ``eval``),
+  ``train_log.jsonl`` (one row per step: step, epoch, losses, lr, grad_norm, skipped, seconds),
+  ``val_log.jsonl`` (one row per validation: IR, NFMR in %), ``last.pt`` (every epoch, every ``--save-every``
+  steps and at the end) and ``best.pt`` (highest validation IR + NFMR), written atomically. Checkpoints hold
+  model, optimizer, scheduler, config, neighbour limits, epoch/step, RNG states and the eval settings, as tensors
+  and plain values (``torch.load(weights_only=True)``).
+- Validation scores matches as ``nonrigid eval`` does (``nonrigid.pipeline.correspondence_metrics``), with the
+  ``eval`` section of ``--config``/``--set`` (the pipeline's: ``--set eval.match_thresh=0.02``; its defaults
+  otherwise), kept by a resumed run.
 - Distributed: when WORLD_SIZE > 1 (``torchrun --nproc_per_node=K``), ``torch.distributed`` is initialised from
   the environment (gloo on the CPU, nccl on CUDA, one GPU per LOCAL_RANK), the data is split by
   DistributedSampler, the model is wrapped in DistributedDataParallel (``find_unused_parameters`` only where the
@@ -33,7 +37,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Optional
 
@@ -41,6 +45,7 @@ import numpy as np
 import torch
 
 from nonrigid.errors import InputError
+from nonrigid.pipeline import EvalConfig, correspondence_metrics
 from nonrigid.fsutil import append_jsonl as _append_jsonl  # flushed and fsynced
 
 from .config import DiffPCRConfig, from_dict, to_dict
@@ -66,6 +71,9 @@ class TrainOptions:
         val_limit: at most this many validation pairs (None = all); workers: DataLoader processes;
         save_every: also write ``last.pt`` every this many steps (0 = per epoch and at the end);
         progress: a tqdm bar on rank 0.
+        eval: how validation scores the matches: the ``eval`` section of ``nonrigid run``/``eval``
+            (``nonrigid.pipeline.EvalConfig``; ``--set eval.match_thresh=...``). None: the settings the resumed
+            checkpoint recorded, else the pipeline's defaults.
     """
 
     data: Path
@@ -80,6 +88,7 @@ class TrainOptions:
     workers: int = 0
     save_every: int = 0
     progress: bool = True
+    eval: Optional[EvalConfig] = None
 
 
 @dataclass
@@ -136,35 +145,27 @@ def _step_seed(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(rank), int(step)]).generate_state(1)[0])
 
 
-def matcher_metrics(pair, corr) -> dict:
-    """IR and NFMR (%) of correspondences on a pair with ground truth, as ``nonrigid.pipeline.evaluate`` computes
-    them (thresholds of ``EvalConfig``: 0.04 m, NFMR radius 0.1 m; superpoints as the matched points)."""
-    from nonrigid.metrics import coarse_gt_target, inlier_ratio, nfmr
-    from nonrigid.pipeline import EvalConfig
-
-    ec = EvalConfig()
-    rot, trans = pair.gt_rigid()
-    gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
-    ir = inlier_ratio(corr.src_points, corr.tgt_points, gt_tgt, thresh=ec.match_thresh)
-    idx = pair.metric_index if pair.metric_index is not None else torch.arange(pair.src.shape[0])
-    query = pair.src[idx]
-    score = nfmr(corr.src_points, corr.tgt_points, query, pair.gt_warp(query, pair.gt_s2t_flow[idx]),
-                 thresh=ec.match_thresh, radius=ec.nfmr_radius)
-    return {"IR": ir, "NFMR": score, "num_correspondences": len(corr)}
+def matcher_metrics(pair, corr, eval_cfg: Optional[EvalConfig] = None) -> dict:
+    """``nonrigid.pipeline.correspondence_metrics(pair, corr, eval_cfg)``: {IR, NFMR (%), num_correspondences} as
+    ``nonrigid run``/``eval`` compute them (``eval_cfg`` None: the ``EvalConfig`` defaults). Kept for the callers
+    that import it from here; it computes nothing itself."""
+    return correspondence_metrics(pair, corr, eval_cfg)
 
 
 def validate(model: DiffPCR, dataset: FourDMatchPairs, steps: int, seed: int, dist_info: DistInfo,
-             limit: Optional[int] = None) -> dict:
+             limit: Optional[int] = None, eval_cfg: Optional[EvalConfig] = None) -> dict:
     """Mean IR and NFMR (%) over the validation pairs, each matched with ``steps`` reverse steps (``seed``).
 
-    Pairs are split across ranks (index % world) and the sums reduced, so every rank returns the same numbers.
+    Each pair is scored by ``nonrigid.pipeline.correspondence_metrics`` with ``eval_cfg`` (a
+    ``nonrigid.pipeline.EvalConfig``, as ``nonrigid eval`` scores a matcher; None: its defaults). Pairs are split
+    across ranks (index % world) and the sums reduced, so every rank returns the same numbers.
     """
     count = len(dataset) if limit is None else min(len(dataset), int(limit))
     sums = torch.zeros(4, dtype=torch.float64)  # IR, NFMR, correspondences, pairs
     for index in range(dist_info.rank, count, dist_info.world):
         pair = dataset.load_pair(index)
         corr = match_pair(model, pair, steps=steps, seed=seed)
-        m = matcher_metrics(pair, corr)
+        m = correspondence_metrics(pair, corr, eval_cfg)
         sums += torch.tensor([m["IR"], m["NFMR"], m["num_correspondences"], 1.0], dtype=torch.float64)
     if dist_info.distributed:
         import torch.distributed as dist
@@ -282,6 +283,16 @@ def _run_config(cfg: Optional[DiffPCRConfig], opts: TrainOptions):
     return cfg, ckpt
 
 
+def _eval_settings(opts: TrainOptions, ckpt) -> EvalConfig:
+    """Validation's eval settings: ``opts.eval``, else those the resumed checkpoint recorded, else the defaults."""
+    from nonrigid.config import build_dataclass
+
+    if opts.eval is not None:
+        return opts.eval
+    saved = None if ckpt is None else ckpt.payload.get("eval")
+    return build_dataclass(EvalConfig, saved or {}, "eval")
+
+
 def _calibrate_limits(cfg: DiffPCRConfig, train_root: Path, dist_info: DistInfo) -> None:
     """Set ``backbone.neighbour_limits`` once, on rank 0, from the unaugmented training pairs in name order
     (§R2), and share them with the other ranks."""
@@ -313,15 +324,15 @@ def resume_training(ckpt, model: DiffPCR, optimizer: torch.optim.Optimizer, sche
     return state
 
 
-def _prepare_out(out: Path, cfg: DiffPCRConfig, step: int) -> None:
+def _prepare_out(out: Path, cfg: DiffPCRConfig, eval_cfg: EvalConfig, step: int) -> None:
     """Rank 0: drop log rows past ``step`` (a fresh start empties an earlier attempt's logs) and write the
-    resolved config."""
+    resolved config, with validation's ``eval`` section (``--config`` reads it back)."""
     from nonrigid.config import dump_yaml
     from nonrigid.fsutil import write_text
 
     for log in ("train_log.jsonl", "val_log.jsonl"):
         _trim_log(out / log, step)
-    write_text(out / "config.yaml", dump_yaml(to_dict(cfg)))
+    write_text(out / "config.yaml", dump_yaml({**to_dict(cfg), "eval": asdict(eval_cfg)}))
 
 
 def _wrap_distributed(model: DiffPCR, cfg: DiffPCRConfig, dist_info: DistInfo) -> torch.nn.Module:
@@ -410,15 +421,18 @@ class _Run:
     sampler: object
     max_steps: int
     log: _StepLog
+    eval_cfg: EvalConfig
 
 
 def _save(run: _Run, name: str) -> None:
-    """Rank 0: write checkpoint ``name`` (model, optimizer, scheduler, train state, RNG states, data folders)."""
+    """Rank 0: write checkpoint ``name`` (model, optimizer, scheduler, train state, RNG states, data folders,
+    validation's eval settings)."""
     if not run.dist_info.main:
         return
     save_checkpoint(run.out / name, run.model, optimizer=run.optimizer.state_dict(),
                     scheduler=run.scheduler.state_dict(), epoch=run.state.epoch, step=run.state.step,
-                    train_state=run.state.to_dict(), rng=_rng_state(), data=run.data_record)
+                    train_state=run.state.to_dict(), rng=_rng_state(), data=run.data_record,
+                    eval=asdict(run.eval_cfg))
 
 
 def _validate_and_keep_best(run: _Run) -> None:
@@ -427,7 +441,7 @@ def _validate_and_keep_best(run: _Run) -> None:
         return
     state = run.state
     metrics = validate(run.model, run.val_set, run.opts.val_steps, run.cfg.train.seed, run.dist_info,
-                       run.opts.val_limit)
+                       run.opts.val_limit, run.eval_cfg)
     score = metrics["IR"] + metrics["NFMR"]
     state.last_val = {"step": state.step, "score": score}
     if run.dist_info.main:
@@ -486,6 +500,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     dist_info = init_distributed(opts.device)
     out = Path(opts.out)
     cfg, ckpt = _run_config(cfg, opts)
+    eval_cfg = _eval_settings(opts, ckpt)
     tc = cfg.train
 
     train_root = split_root(opts.data, "train")
@@ -503,7 +518,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     else:
         state = resume_training(ckpt, model, optimizer, scheduler, dist_info.world)
     if dist_info.main:
-        _prepare_out(out, cfg, state.step)
+        _prepare_out(out, cfg, eval_cfg, state.step)
     net = _wrap_distributed(model, cfg, dist_info)
 
     sampler = DistributedSampler(train_set, num_replicas=dist_info.world, rank=dist_info.rank, shuffle=True,
@@ -517,7 +532,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     log = _StepLog(out / "train_log.jsonl", dist_info,
                    total=max(0, min(max_steps, tc.epochs * batches_per_epoch) - state.step), progress=opts.progress)
     run = _Run(cfg, opts, dist_info, out, model, net, optimizer, scheduler, state, train_set, val_set, data_record,
-               sampler, max_steps, log)
+               sampler, max_steps, log, eval_cfg)
     while state.epoch < tc.epochs and state.step < max_steps:
         if _train_epoch(run, collate_fn):
             break
@@ -539,8 +554,9 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
 # command line
 
 
-def _resolve_config(args) -> DiffPCRConfig:
-    from nonrigid.config import apply_overrides, load_yaml
+def _resolve_config(args) -> tuple[DiffPCRConfig, EvalConfig]:
+    """The model config and validation's eval settings (its ``eval`` section) of ``--config``/``--preset``/``--set``."""
+    from nonrigid.config import apply_overrides, build_dataclass, load_yaml
 
     values = load_yaml(args.config) if args.config else {}
     if args.preset is not None:
@@ -550,8 +566,10 @@ def _resolve_config(args) -> DiffPCRConfig:
     apply_overrides(values, args.overrides)
     if args.seed is not None:
         values.setdefault("train", {})["seed"] = int(args.seed)
-    cfg = from_dict(values)
-    return cfg
+    eval_values = values.pop("eval", None) or {}
+    if not isinstance(eval_values, dict):
+        raise InputError("--config/--set", f"eval must be a mapping, got {eval_values!r}")
+    return from_dict(values), build_dataclass(EvalConfig, eval_values, "eval")
 
 
 def _handler(args) -> int:
@@ -559,7 +577,7 @@ def _handler(args) -> int:
         raise InputError("--resume", "a resumed run takes its config from the checkpoint; drop --config/--set/--preset")
     if args.data is None and args.resume is None:
         raise InputError("--data", "give the training data folder (DIR/train, or a folder of .npz pairs)")
-    cfg = _resolve_config(args) if args.resume is None else None
+    cfg, eval_cfg = _resolve_config(args) if args.resume is None else (None, None)
     data, val_data = args.data, args.val_data
     if data is None:  # resume without --data: the folders recorded in the checkpoint
         recorded = load_checkpoint(args.resume, "cpu").payload.get("data") or {}
@@ -572,7 +590,7 @@ def _handler(args) -> int:
         data=Path(data), out=Path(out), val_data=Path(val_data) if val_data else None,
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
-        save_every=args.save_every, progress=not args.quiet,
+        save_every=args.save_every, progress=not args.quiet, eval=eval_cfg,
     )
     if opts.val_steps < 0:
         raise InputError("--val-steps", f"must be >= 0, got {opts.val_steps}")
