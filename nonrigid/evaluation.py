@@ -137,7 +137,7 @@ def identity_metrics(pair, eval_cfg=None) -> Optional[dict]:
     return {key: metrics[key] for key in (*METRIC_KEYS, "vis", "occ")}
 
 
-def _identity_metrics_or_none(pair, eval_cfg) -> Optional[dict]:
+def identity_metrics_or_none(pair, eval_cfg) -> Optional[dict]:
     """:func:`identity_metrics`, or None when even that fails (a pair with non-finite ground truth):
     the pair is then counted unscorable, not scored with something made up."""
     if pair is None:
@@ -155,7 +155,7 @@ def _identity_from_file(pipeline: Pipeline, path: Path) -> Optional[dict]:
         pair = pipeline.load(pair=path)
     except Exception:  # noqa: BLE001 - an unreadable file has no ground truth: unscorable
         return None
-    return _identity_metrics_or_none(pair, pipeline.eval_cfg)
+    return identity_metrics_or_none(pair, pipeline.eval_cfg)
 
 
 def _select_pairs(data: str, manifest: str | None, limit: int | None) -> tuple[list, dict]:
@@ -243,7 +243,7 @@ def _run_eval_locked(refs: list, config: dict, out_dir: Path, extra: dict, retry
             row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                        traceback=traceback.format_exc(limit=3))
         if row["status"] != "ok":  # scored as the identity in the summary's headline (None: unscorable)
-            row["identity_metrics"] = _identity_metrics_or_none(pair, pipeline.eval_cfg)
+            row["identity_metrics"] = identity_metrics_or_none(pair, pipeline.eval_cfg)
         row["wall_s"] = time.perf_counter() - t0
         append_jsonl(results_path, row)
         if row["status"] == "ok" and row.get("EPE") is not None:
