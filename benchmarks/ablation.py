@@ -39,7 +39,7 @@ def measure(weights: str | Path, refs: list, seed: int = 0, eval_cfg=None) -> di
     from nonrigid.io import load_4dmatch_npz, pair_seed
     from nonrigid.pipeline import correspondence_metrics
 
-    from diffpcr.model import load_model, match_pair
+    from diffpcr.model import load_model, sample_and_extract
 
     model = load_model(weights)
     out = {}
@@ -48,7 +48,8 @@ def measure(weights: str | Path, refs: list, seed: int = 0, eval_cfg=None) -> di
         for ref in refs:
             pair = load_4dmatch_npz(ref.path, max_points=30000, seed=seed, name=ref.name)
             t0 = time.perf_counter()
-            corr = match_pair(model, pair, steps=steps, init=init, seed=pair_seed(pair.name, seed))
+            match = sample_and_extract(model, pair, steps=steps, init=init, seed=pair_seed(pair.name, seed))
+            corr = match.correspondences
             rows.append({**correspondence_metrics(pair, corr, eval_cfg), "seconds": time.perf_counter() - t0})
         out[label] = {k: sum(r[k] for r in rows) / max(1, len(rows))
                       for k in ("IR", "NFMR", "num_correspondences", "seconds")}

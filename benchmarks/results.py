@@ -15,8 +15,9 @@ Per section with ground truth, two tables:
 - matcher: IR / NFMR / number of correspondences / seconds per pair of ``oneshot`` (0 steps) and Diff-PCR with
   every S of ``--steps-list`` from the Gaussian start and from the backbone start (η = 0), and at S = 20 η = 1
   and (with ``--ablation-weights``) the denoiser without timestep conditioning. Every pair is encoded once per model
-  (exactly as ``diffpcr.model.match_pair`` does, seed ``nonrigid.io.pair_seed(name, seed)``), then each setting
-  samples from a fresh generator with that seed; a row's seconds = encode + its sampling + extraction.
+  (``diffpcr.model.encode_pair``, seed ``nonrigid.io.pair_seed(name, seed)``), then each setting goes through
+  ``diffpcr.model.sample_and_extract`` with that encoding (the matcher plugins' path, so the matches are theirs);
+  a row's seconds = encode + its sampling + extraction.
 - pipeline: EPE / AccS / AccR / Outlier (full, vis, occ), IR / NFMR and seconds per pair of the user-facing
   ``nonrigid.pipeline.Pipeline`` with matchers none / oneshot / diffpcr (20 steps, the checkpoint's start) / gt
   and the NDP back-end at its defaults, and Coherent Point Drift (back-end ``cpd``, matcher none), averaged by
@@ -384,8 +385,9 @@ class _Run:
 
 # ------------------------------------------------------------------------------------------------- matcher table
 def _encode(model, pair, seed: int, device: torch.device):
-    """``match_pair``'s first half (``diffpcr.model.encode_pair``: cap the clouds, build the batch, encode) with
-    the matcher plugins' default cap. (coarse, seconds)."""
+    """The pair encoded once per checkpoint (``diffpcr.model.encode_pair``, the first half of
+    ``sample_and_extract``: cap the clouds at the matcher plugins' default, build the batch, encode), for every
+    setting of the matcher table to sample from. (coarse, seconds)."""
     from diffpcr.model import encode_pair
 
     t0 = time.perf_counter()
@@ -395,19 +397,13 @@ def _encode(model, pair, seed: int, device: torch.device):
 
 
 def _sample_and_extract(model, coarse, pair, setting: MatcherSetting, seed: int, device: torch.device):
-    """``match_pair``'s second half for one setting, from a fresh generator seeded like it. (corr, seconds)."""
-    from diffpcr.model import extract_correspondences
+    """One setting from the encoded pair: ``diffpcr.model.sample_and_extract(..., coarse=coarse)``, the path of
+    the matcher plugins, so its matches are theirs. (corr, seconds of sampling + extraction)."""
+    from diffpcr.model import sample_and_extract
 
-    cc = model.cfg.correspondence
-    t0 = time.perf_counter()
-    gen = torch.Generator(device=model.device).manual_seed(int(seed))  # as encode_pair's, fresh per setting
-    with torch.no_grad():
-        result = model.sample(coarse, steps=setting.steps, eta=setting.eta, init=setting.init, generator=gen)
-        n, m = int(coarse.src_mask[0].sum()), int(coarse.tgt_mask[0].sum())
-        corr = extract_correspondences(result.matrix[0, :n, :m], coarse.src_points[0, :n], coarse.tgt_points[0, :m],
-                                       pair.src, pair.tgt, cc.threshold, cc.mutual)
-    synchronize(device)
-    return corr, time.perf_counter() - t0
+    match = sample_and_extract(model, pair, steps=setting.steps, eta=setting.eta, init=setting.init,
+                               seed=int(seed), coarse=coarse)
+    return match.correspondences, match.sample_s
 
 
 def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: list[MatcherSetting]) -> list[dict]:
