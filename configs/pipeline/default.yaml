@@ -11,5 +11,9 @@ device: cpu
 io:
   max_points: 30000
   gt: auto
+normalize:
+  units: auto   # auto | m | cm | mm (run --units); a 4DMatch .npz pair is metres
+rigid_init:
+  method: default   # auto for two geometry files, none for a 4DMatch .npz pair; auto | none | fpfh
 eval: {}
 export: {}
