@@ -38,7 +38,8 @@ def test_given_units_win_and_far_sizes_warn():
     assert out["units"] == "m" and out["scale"] == 1.0 and any("far from" in c for c in caught)
     out, caught = _units(0.75, units="mm")
     assert out["scale"] == 0.001 and any("far from" in c for c in caught)
-    assert resolve_units(750.0, NormalizeConfig(), metric_file=True)["units"] == "m"  # 4DMatch: metres
+    with pytest.warns(UserWarning, match="far from"):  # 4DMatch: metres, whatever the size says
+        assert resolve_units(750.0, NormalizeConfig(), metric_file=True)["units"] == "m"
     out, _ = _units(0.25, extent=1.0)
     assert out["scale"] == pytest.approx(4.0)
     with pytest.raises(InputError, match="units"):
