@@ -157,7 +157,9 @@ def _read_mesh(path: Path) -> LoadedGeometry:
         if uv.shape != (points.shape[0], 2):
             uv = None
     normals = None
-    if "vertex_normals" in getattr(loaded, "_cache", {}) or getattr(loaded, "vertex_normals", None) is not None:
+    # only normals the file carries (trimesh caches them at load); asking for ``vertex_normals`` would compute
+    # them for every mesh (12 s and a sparse vertex-face matrix for 1.35 M vertices) for nothing
+    if "vertex_normals" in getattr(loaded, "_cache", {}):
         try:
             normals = np.asarray(loaded.vertex_normals, dtype=np.float32)
         except Exception:
