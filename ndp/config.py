@@ -43,8 +43,10 @@ class NDPConfig:
     """Per-level motion: "se3" (x' = R x + t), "sim3" (x' = s R x + t, s = 1 + scale·head) or "flow" (x' = x + t)."""
     rotation_eps: float = 1e-4
     """Below this rotation angle (rad) Rodrigues uses its Taylor series (no division by zero at theta = 0)."""
-    warp_chunk: int = 65536
-    """Points per chunk when warping arbitrary clouds, bounding memory (activations are chunk x width)."""
+    warp_chunk: int = 4096
+    """Points per chunk when warping arbitrary clouds, bounding memory (activations are chunk x width). 4096 keeps
+    a level's activations (2 MB) in cache: warping 100 000 points through 10 levels took 1.3-1.7 s on one CPU
+    thread against 4.7 s with chunks of 65 536 (the earlier default), on the 2-core dev box under load."""
 
     # --- optimiser ---------------------------------------------------------------------------
     lr: float = 0.01
