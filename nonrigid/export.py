@@ -195,9 +195,27 @@ def _build_trimesh(verts: np.ndarray, faces: np.ndarray, uv: Optional[np.ndarray
         colors = _vertex_colors(mesh, verts.shape[0])
         if colors is not None:
             visual = trimesh.visual.ColorVisuals(vertex_colors=colors)
-    # process=False/validate=False: no merging, no reordering, no dropped faces. Normals are left
-    # to trimesh to recompute (area-weighted) from the warped vertices.
-    return trimesh.Trimesh(vertices=verts, faces=faces, visual=visual, process=False, validate=False)
+    # process=False/validate=False: no merging, no reordering, no dropped faces. Normals are recomputed from the
+    # warped vertices (area-weighted, vertex_normals below; trimesh's own angle-weighted ones took 5 s of the 6 s
+    # it spent writing a 1.35 M-vertex mesh).
+    return trimesh.Trimesh(vertices=verts, faces=faces, visual=visual, vertex_normals=vertex_normals(verts, faces),
+                           process=False, validate=False)
+
+
+def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals: the sum of the adjacent faces' cross products (area-weighted), normalised;
+    (0, 0, 0) for a vertex in no face or only in degenerate ones. ``verts`` (V, 3), ``faces`` (F, 3) int."""
+    x, y, z = (np.ascontiguousarray(np.asarray(verts, dtype=np.float64)[:, c]) for c in range(3))
+    i, j, k = (np.ascontiguousarray(faces[:, c]) for c in range(3))
+    ax, ay, az = x[j] - x[i], y[j] - y[i], z[j] - z[i]  # edge i -> j of every face
+    bx, by, bz = x[k] - x[i], y[k] - y[i], z[k] - z[i]  # edge i -> k
+    cross = (ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx)  # |.| = twice the face's area
+    normals = np.zeros((len(verts), 3))
+    for corner in (i, j, k):
+        for c in range(3):
+            normals[:, c] += np.bincount(corner, weights=cross[c], minlength=len(verts))
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0)
 
 
 def _write_with_trimesh(path: Path, ext: str, verts, faces, uv, mesh) -> None:
@@ -239,7 +257,7 @@ def _write_obj(path: Path, verts, faces, uv, mesh) -> None:
     else:
         import trimesh
 
-        normals = trimesh.Trimesh(vertices=verts, faces=faces, process=False, validate=False).vertex_normals
+        normals = vertex_normals(verts, faces)
         if uv is not None:
             np.savetxt(lines, uv, fmt="vt %.9g %.9g")
         np.savetxt(lines, normals, fmt="vn %.6f %.6f %.6f")
