@@ -37,8 +37,8 @@ class NDPBackend:
 
     Options are :class:`NDPConfig` fields plus an optional ``"preset"``. Without a preset the
     back-end picks ``reference_consecutive`` (chamfer NDP with the stall counter reset after
-    progress: on the cactus pair median EPE 10.9 mm over seeds 0-2 against 16.9 mm for the exact
-    reference rule, docs/NDP.md; ``--set backend.preset=reference`` gives the reference's
+    progress: the lower median EPE on the cactus pair over seeds 0-2 than the exact reference rule,
+    docs/NDP.md and docs/ndp_cactus.json; ``--set backend.preset=reference`` gives the reference's
     cumulative counter) when it gets no correspondences and ``robust`` (confidence-weighted
     Geman-McClure landmarks whose scale anneals over the pyramid, plus a truncated chamfer term for the
     parts the correspondences do not cover; docs/PRUNING.md) when it gets a ``Correspondences`` object.

@@ -51,7 +51,8 @@ def _pad_rows(aug: torch.Tensor, multiple: int) -> torch.Tensor:
 def _row_argmin(sq: torch.Tensor, block: int) -> torch.Tensor:
     """argmin over dim 1 of sq: (N, M) -> (N,), M a multiple of ``block``, in two stages.
 
-    torch's CPU argmin (and min with indices) is several times slower than ``amin`` on wide rows;
+    torch's CPU argmin (and min with indices) is slower than ``amin`` on wide rows (docs/ndp_cactus.json, row
+    ``micro``: 2000 x 2048, blocked against direct);
     block minima (one ``amin`` pass), the best block, then the argmin inside that block give the
     same index as a direct argmin (up to ties).
     """

@@ -105,8 +105,8 @@ def resolve_loss_mode(mode: str, num_landmarks: int, w_cd: float) -> str:
 def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Optimizer:
     """Adam with default betas; the fused kernel where the device/dtype has one.
 
-    Same update rule; on 2 CPU cores the fused step takes 0.14 ms instead of 0.6 ms for the
-    ten parameter tensors of a level (the loop runs the step thousands of times per pair).
+    Same update rule; the fused step is about three times faster for the ten parameter tensors of a
+    level (docs/ndp_cactus.json, row ``micro``; the loop runs the step thousands of times per pair).
     """
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
