@@ -185,7 +185,9 @@ def ddim_sample(
     x = e_init
     e0_hat = None
     traj = []
-    for i, (t, t_next) in enumerate(pairs):
+    from nonrigid.progress import bar  # a bar only where the caller enabled them (run, demo)
+
+    for i, (t, t_next) in enumerate(bar(pairs, desc="match (diffusion steps)", unit="step")):
         t_vec = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         e0_hat = denoise_fn(x, t_vec)
         if e0_hat.shape != x.shape:

@@ -16,6 +16,8 @@ from typing import Callable, Optional, Sequence
 
 import torch
 
+from nonrigid.progress import bar
+
 from .config import NDPConfig
 from .losses import ChamferTarget, landmark_loss, residual_norms
 from .pyramid import NeuralDeformationPyramid
@@ -230,6 +232,7 @@ class NDPOptimizer:
         stop_reasons: list[str] = []
         robust_scales: list[float] = []
         non_finite_levels: list[int] = []
+        levels = bar(desc="deform (NDP levels)", total=pyramid.num_levels, unit="level")
         for level_idx, level in enumerate(pyramid.levels):
             pyramid.set_trainable(level_idx)
             if inputs.use_landmarks:
@@ -242,6 +245,9 @@ class NDPOptimizer:
             stop_reasons.append(outcome.reason)
             if outcome.reason == STOP_NON_FINITE:
                 non_finite_levels.append(level_idx)
+            levels.set_postfix(loss=f"{outcome.history[-1]:.4g}" if outcome.history else "-", refresh=False)
+            levels.update()
+        levels.close()
 
         pyramid.set_trainable(None)
         pyramid.eval()

@@ -501,9 +501,14 @@ def load_pair(
     if Path(source).suffix.lower() == ".npz" or Path(target).suffix.lower() == ".npz":
         raise InputError(source if Path(source).suffix.lower() == ".npz" else target,
                          "a 4DMatch .npz holds a whole pair: pass it with --pair")
+    from .progress import bar
+
     caught: list[str] = []
-    with collect_warnings(caught):
-        src_geo, tgt_geo = read_geometry(source), read_geometry(target)
+    with collect_warnings(caught), bar(desc="load", total=2, unit="file") as progress:
+        src_geo = read_geometry(source)
+        progress.update()
+        tgt_geo = read_geometry(target)
+        progress.update()
     same_topology = (
         src_geo.mesh is not None and tgt_geo.mesh is not None
         and src_geo.points.shape == tgt_geo.points.shape
