@@ -39,6 +39,8 @@ __all__ = ["render_preview", "plot_histogram", "check_offscreen_rendering", "DEF
 
 #: Fixed colour range of the error panel, so that previews of different runs compare by eye.
 DEFAULT_ERROR_RANGE_MM = (0.0, 50.0)
+#: Larger clouds and meshes are drawn reduced to this many vertices (a 1600 x 600 image has 960 000 pixels).
+PREVIEW_MAX_POINTS = 200_000
 
 SRC_COLOR = "#e8743b"  # orange: the source, before and after warping
 TGT_COLOR = "#3a7dc9"  # blue: the target
@@ -194,12 +196,19 @@ class _PreviewData:
     error_range_mm: tuple[float, float]
     error_mm: np.ndarray
     bar_title: str
+    error_all_mm: Optional[np.ndarray] = None
+    """Every input point's error (mm) when the drawing is decimated (the panel's median / max use these)."""
+    note: str = ""
+    """What was drawn, when it is not every input point (e.g. ``drawn reduced: 128 k of 1.35 M source, ...``)."""
 
 
-def _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm) -> _PreviewData:
+def _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm,
+                  max_points: Optional[int] = None) -> _PreviewData:
     """:func:`render_preview`'s arguments checked and converted; ValueError when they do not fit together.
 
-    Without ``errors`` the error is each warped point's distance to its nearest target point.
+    Without ``errors`` the error is each warped point's distance to its nearest target point. Each cloud or mesh
+    above ``max_points`` vertices is reduced to at most that many (:func:`_decimate`) before anything else is
+    computed on it.
     """
     src_np, tgt_np, warped_np = _points("src", src), _points("tgt", tgt), _points("warped", warped)
     if warped_np.shape != src_np.shape:
@@ -213,18 +222,80 @@ def _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_ra
     low, high = (float(v) for v in error_range_mm)
     if not low < high:
         raise ValueError(f"error_range_mm must be (low, high) with low < high, got {tuple(error_range_mm)}")
+    err_m = None
     if errors is not None:
         err_m = _numpy(errors, np.float64).reshape(-1)
         if err_m.shape[0] != src_np.shape[0]:
             raise ValueError(f"errors must be (N,) = ({src_np.shape[0]},), got {tuple(_numpy(errors).shape)}")
+    err_all = note = None
+    num_src, num_tgt = src_np.shape[0], tgt_np.shape[0]
+    if max_points is not None and num_src > max_points:
+        reduce, src_f = _decimate(src_np, src_f, max_points)
+        src_np, warped_np = reduce(src_np), reduce(warped_np)
+        if err_m is not None:
+            err_all, err_m = err_m * 1000.0, reduce(err_m)
+    if max_points is not None and num_tgt > max_points:
+        reduce, tgt_f = _decimate(tgt_np, tgt_f, max_points)
+        tgt_np = reduce(tgt_np)
+    if (num_src, num_tgt) != (src_np.shape[0], tgt_np.shape[0]):
+        note = (f"drawn reduced: {_count(src_np.shape[0])} of {_count(num_src)} source,\n"
+                f"{_count(tgt_np.shape[0])} of {_count(num_tgt)} target points")
+    if err_m is not None:
         bar_title = "error (mm)"
     else:
         from scipy.spatial import cKDTree
 
-        err_m = cKDTree(tgt_np).query(warped_np, k=1)[0]
+        err_m = cKDTree(tgt_np).query(warped_np, k=1)[0]  # on what is drawn: the reduced clouds
         bar_title = "distance to target (mm)"
     return _PreviewData(src_np, tgt_np, warped_np, src_f, tgt_f, int(size[0]), int(size[1]), (low, high),
-                        err_m * 1000.0, bar_title)
+                        err_m * 1000.0, bar_title, err_all, note or "")
+
+
+def _count(n: int) -> str:
+    return f"{n / 1e6:.3g} M" if n >= 1_000_000 else f"{n / 1e3:.3g} k" if n >= 10_000 else str(n)
+
+
+def _decimate(points: np.ndarray, faces: Optional[np.ndarray], max_points: int, seed: int = 0):
+    """``(reduce, faces)`` that draw a cloud or mesh of more than ``max_points`` vertices with at most that many.
+
+    A cloud (no faces): a fixed random subset (``seed``). A mesh: vertex clustering on a grid, the cell grown
+    until at most ``max_points`` cells hold vertices; each cell becomes one vertex, faces are re-indexed and those
+    that collapse (or repeat) dropped, so the surface stays closed where it was. ``reduce(values)`` maps any
+    per-vertex array of the input ((N,) or (N, C)) to the drawn vertices: the subset, or each cell's mean (so
+    the warped source, decimated with the source's cells, keeps its vertex-for-vertex link to it).
+    """
+    n = points.shape[0]
+    if faces is None or not faces.size:
+        keep = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
+        return (lambda values: values[keep]), faces
+    lo = points.min(axis=0)
+    extent = np.maximum(points.max(axis=0) - lo, 1e-12)
+    cell = float(np.linalg.norm(extent)) / np.sqrt(max_points)  # a surface fills ~ (size / cell)^2 cells
+    for _ in range(20):
+        grid = np.floor((points - lo) / cell).astype(np.int64)
+        dims = grid.max(axis=0) + 1
+        keys = (grid[:, 0] * dims[1] + grid[:, 1]) * dims[2] + grid[:, 2]
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        if counts.shape[0] <= max_points:
+            break
+        cell *= 1.05 * np.sqrt(counts.shape[0] / max_points)
+    inverse = inverse.reshape(-1)
+    num = counts.shape[0]
+
+    def reduce(values: np.ndarray) -> np.ndarray:
+        values = np.asarray(values, dtype=np.float64)
+        flat = values.reshape(n, -1)
+        sums = np.stack([np.bincount(inverse, weights=flat[:, j], minlength=num) for j in range(flat.shape[1])], 1)
+        return (sums / counts[:, None]).reshape((num,) + values.shape[1:])
+
+    new = inverse[faces]
+    new = new[(new[:, 0] != new[:, 1]) & (new[:, 1] != new[:, 2]) & (new[:, 0] != new[:, 2])]
+    ordered = np.sort(new, axis=1)
+    if num < 2**20:  # one int64 key per face
+        _, first = np.unique((ordered[:, 0] * num + ordered[:, 1]) * num + ordered[:, 2], return_index=True)
+    else:
+        _, first = np.unique(ordered, axis=0, return_index=True)
+    return reduce, new[np.sort(first)]
 
 
 def _geometry(points: np.ndarray, faces: Optional[np.ndarray]):
@@ -292,12 +363,12 @@ def _draw_errors(scene: _Scene, panel: int, error_mesh, data: _PreviewData) -> N
             width=0.07, height=0.7, n_labels=6, fmt="%.0f", title_font_size=round(1.4 * font), label_font_size=font,
         ),
     )
-    err_mm = data.error_mm
+    err_mm = data.error_mm if data.error_all_mm is None else data.error_all_mm
     finite = err_mm[np.isfinite(err_mm)]
     stats = f"median {np.median(finite):.1f} mm, max {finite.max():.1f} mm" if finite.size else "no finite values"
     if finite.size < err_mm.size:
         stats += f" ({err_mm.size - finite.size} unknown, grey)"
-    scene.label(f"{data.bar_title.split(' (')[0]}\n{stats}")
+    scene.label(f"{data.bar_title.split(' (')[0]}\n{stats}" + (f"\n{data.note}" if data.note else ""))
 
 
 def _frame_all(scene: _Scene, data: _PreviewData) -> None:
@@ -352,6 +423,7 @@ def render_preview(
     size: tuple[int, int] = (1600, 600),
     *,
     error_range_mm: tuple[float, float] = DEFAULT_ERROR_RANGE_MM,
+    max_points: Optional[int] = PREVIEW_MAX_POINTS,
 ) -> Path:
     """Render a three-panel preview image of a registration, off screen.
 
@@ -372,6 +444,10 @@ def render_preview(
         title: a line printed in the first panel (e.g. the pair name and EPE).
         size: (width, height) of the image in pixels.
         error_range_mm: (low, high) of the colour scale, mm; values above are drawn in the top colour.
+        max_points: a cloud or mesh with more vertices is drawn reduced to at most this many (a fixed random
+            subset of a cloud; a mesh by vertex clustering, the warped source with the source's clusters), so
+            that the preview's time and memory do not grow with the input; the median / max printed are still
+            those of every point, and the error panel says what was drawn. None draws everything.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
@@ -382,10 +458,17 @@ def render_preview(
         RuntimeError: no off-screen OpenGL is available here (see :func:`check_offscreen_rendering`);
             nothing is written then.
     """
-    data = _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm)
-    path = _image_path(path)
-    check_offscreen_rendering()  # raises RuntimeError rather than letting VTK crash this process
-    _save_image(path, _render(data, title))
+    from .progress import bar
+
+    with bar(desc="preview", total=3, unit="step") as progress:
+        data = _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_range_mm, max_points)
+        path = _image_path(path)
+        check_offscreen_rendering()  # raises RuntimeError rather than letting VTK crash this process
+        progress.update()
+        image = _render(data, title)
+        progress.update()
+        _save_image(path, image)
+        progress.update()
     return path
 
 
