@@ -264,7 +264,6 @@ class Pipeline:
                        frame: dict) -> RegistrationResult:
         """The result of the fit in the internal frame, as the user's: deformation, flow, correspondences and
         metrics (in metres, against the user pair's own ground truth)."""
-        from .metrics import chamfer_l1
         from .normalize import FramedDeformation, scale_pair
 
         scale = frame["scale"]
@@ -272,7 +271,11 @@ class Pipeline:
         deformation = FramedDeformation(inner.deformation, scale, rot.to(pair.src), trans.to(pair.src))
         t0 = time.perf_counter()
         with torch.no_grad():
-            flow = deformation.warp(pair.src) - pair.src
+            # deformation.warp(pair.src) from the inner fit's own warp of every source point (inner.pair.src is
+            # scale · pair.src), without a second pass of the back-end over all of them
+            inner_warped = inner.pair.src + inner.flow
+            flow = (inner_warped @ deformation.rot.to(inner_warped).T + deformation.trans.to(inner_warped)) / scale
+            flow = flow.to(pair.src) - pair.src
         timings = dict(inner.timings)
         timings["interpolate"] = timings.get("interpolate", 0.0) + time.perf_counter() - t0
         if not torch.isfinite(flow).all():
@@ -298,8 +301,10 @@ class Pipeline:
         timings["evaluate"] = timings.get("evaluate", 0.0) + time.perf_counter() - t0
         diagnostics = dict(inner.diagnostics)
         diagnostics.update(frame["diagnostics"])
-        diagnostics["chamfer_before"] = float(chamfer_l1(metric_pair.src, metric_pair.tgt))
-        diagnostics["chamfer_after"] = float(chamfer_l1(metric_pair.src + flow * mpu, metric_pair.tgt))
+        t0 = time.perf_counter()
+        diagnostics.update(chamfer_diagnostics(metric_pair.src, metric_pair.src + flow * mpu, metric_pair.tgt,
+                                               diagnostics.get("seed", 0)))
+        timings["diagnostics"] = timings.get("diagnostics", 0.0) + time.perf_counter() - t0
         return RegistrationResult(pair=pair, correspondences=kept_user, deformation=deformation, flow=flow,
                                   metrics=metrics, timings=timings, diagnostics=diagnostics)
 
@@ -352,7 +357,7 @@ class Pipeline:
 
         t0 = time.perf_counter()
         with torch.no_grad():
-            flow = deformation.warp(pair.src) - pair.src
+            flow = warp_points(deformation, pair.src) - pair.src
         synchronize(self.device)
         timings["interpolate"] = time.perf_counter() - t0
         if not torch.isfinite(flow).all():
@@ -363,10 +368,9 @@ class Pipeline:
         if metrics is not None and uses_matches:
             metrics["pruned"] = correspondence_metrics(pair, corr, self.eval_cfg)
         timings["evaluate"] = time.perf_counter() - t0
-        from .metrics import chamfer_l1
-
-        diagnostics["chamfer_before"] = float(chamfer_l1(pair.src, pair.tgt))
-        diagnostics["chamfer_after"] = float(chamfer_l1(pair.src + flow, pair.tgt))
+        t0 = time.perf_counter()
+        diagnostics.update(chamfer_diagnostics(pair.src, pair.src + flow, pair.tgt, seed))
+        timings["diagnostics"] = time.perf_counter() - t0
         return RegistrationResult(pair=pair, correspondences=corr, deformation=deformation, flow=flow,
                                   metrics=metrics, timings=timings, diagnostics=diagnostics)
 
@@ -376,6 +380,53 @@ def _scaled(corr: Correspondences, factor: float) -> Correspondences:
         return corr
     return Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points * factor, corr.tgt_points * factor,
                            corr.confidence, dict(corr.meta))
+
+
+WARP_CHUNK = 1 << 18
+"""Points per call of ``deformation.warp`` in the interpolate stage (:func:`warp_points`)."""
+DIAGNOSTIC_POINTS = 20_000
+"""Points per cloud of the chamfer diagnostics (:func:`chamfer_diagnostics`)."""
+
+
+def warp_points(deformation, points: torch.Tensor, chunk: int = WARP_CHUNK) -> torch.Tensor:
+    """``deformation.warp(points)`` for any number of points: (P, 3) -> (P, 3), ``chunk`` points per call into one
+    preallocated output, with a progress bar (:mod:`nonrigid.progress`). Back-ends chunk further inside as they need."""
+    from .progress import bar
+
+    if points.shape[0] <= chunk:
+        return deformation.warp(points)
+    out = torch.empty_like(points)
+    with bar(desc="interpolate", total=points.shape[0], unit="pt", unit_scale=True) as progress:
+        for start in range(0, points.shape[0], chunk):
+            piece = points[start:start + chunk]
+            out[start:start + piece.shape[0]] = deformation.warp(piece)
+            progress.update(piece.shape[0])
+    return out
+
+
+def chamfer_diagnostics(src: torch.Tensor, warped: torch.Tensor, tgt: torch.Tensor, seed: int,
+                        num_points: int = DIAGNOSTIC_POINTS) -> dict:
+    """``{chamfer_before, chamfer_after}``: :func:`~nonrigid.metrics.chamfer_l1` of source → target and warped source
+    → target, metres.
+
+    On clouds above ``num_points`` both are computed on a fixed random subset of ``num_points`` source points (the
+    same for before and after) and of ``num_points`` target points, drawn from a CPU generator seeded with
+    ``seed``: an estimate of the full figure whose cost does not grow with the input (on 1.35 M points the exact
+    value took minutes). Smaller clouds use every point.
+    """
+    from .metrics import chamfer_l1
+
+    gen = torch.Generator().manual_seed(int(seed))
+
+    def pick(n: int) -> Optional[torch.Tensor]:
+        return None if n <= num_points else torch.randperm(n, generator=gen)[:num_points].sort().values
+
+    s_idx, t_idx = pick(src.shape[0]), pick(tgt.shape[0])
+    if s_idx is not None:
+        src, warped = src[s_idx.to(src.device)], warped[s_idx.to(warped.device)]
+    if t_idx is not None:
+        tgt = tgt[t_idx.to(tgt.device)]
+    return {"chamfer_before": float(chamfer_l1(src, tgt)), "chamfer_after": float(chamfer_l1(warped, tgt))}
 
 
 def _check_finite_correspondences(corr: Correspondences) -> None:
