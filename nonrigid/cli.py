@@ -19,6 +19,10 @@ __all__ = ["main", "build_parser"]
 
 log = logging.getLogger("nonrigid")
 
+_CLOCK: dict | None = None
+"""While :func:`main` runs: when the command started (``started``, ``main``: time.perf_counter values) and the
+seconds before main (``startup``), for report.json's ``timings_s``."""
+
 
 _PIPELINE_OPTIONS = ("output", "config", "seed", "device", "plugins")
 """Option groups of the commands that build a pipeline (run, eval, demo, bench)."""
@@ -198,15 +202,29 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
     ``pipeline.pair_key(pair)``, run seed ``pair_run_seed(name, seed)``), so ``run --pair X`` reproduces
     X's row of ``eval``; ``source``/``target`` files run with the config seed as given. report.json
     records the seed used (``seed``) and how it was derived (``seed_derivation``).
-    """
-    from .pipeline import Pipeline, ensure_writable_dir, export_result, pair_run_seed
 
+    Timings: report.json's ``timings_s`` start with ``startup`` (from the process start to ``main``: Python and
+    the imports before it; 0 when ``main`` was called with arguments, inside another program), ``setup`` (from
+    ``main`` to a built pipeline: arguments, config, plugins, weights) and ``load`` (reading and checking the
+    files), then the pipeline's stages; ``total`` runs from the start of the command to just before report.json
+    is written. Progress bars (stderr) unless ``--quiet``.
+    """
+    import time
+
+    from .pipeline import Pipeline, ensure_writable_dir, export_result, pair_run_seed
+    from .progress import enabled
     from .runfolder import staged_run_folder
 
+    now = time.perf_counter()
+    clock = _CLOCK or {"started": now, "main": now, "startup": 0.0}
     ensure_writable_dir(out)  # fail before any work
-    with staged_run_folder(out) as stage:  # locked; --out is replaced whole, or left as it was
+    with staged_run_folder(out) as stage, enabled(not getattr(args, "quiet", False)):
+        # locked; --out is replaced whole, or left as it was
         pipeline = Pipeline(config)
+        before = {"startup": clock["startup"], "setup": time.perf_counter() - clock["main"]}
+        t0 = time.perf_counter()
         loaded = pipeline.load(source, target, pair)
+        before["load"] = time.perf_counter() - t0
         if pair is not None:  # as eval seeds it
             seed = pair_run_seed(loaded.name, config["seed"])
             derivation = {"rule": "pair_run_seed(pair_key, seed)", "pair_key": loaded.name, "seed": config["seed"]}
@@ -214,11 +232,12 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
             seed = config["seed"]
             derivation = {"rule": "seed", "seed": config["seed"]}
         result = pipeline.run(loaded, seed=seed)
+        result.timings = {**before, **result.timings}
         if args.__dict__.get("out_mesh"):
             config.setdefault("export", {})["mesh_name"] = args.out_mesh
         if not preview:
             config.setdefault("export", {})["preview"] = False
-        export_result(result, stage, config, extra_report={"seed_derivation": derivation})
+        export_result(result, stage, config, extra_report={"seed_derivation": derivation}, started=clock["started"])
     return {"result": result, "pair": loaded}
 
 
@@ -231,7 +250,7 @@ def cmd_run(args) -> int:
         raise InputError("--out-mesh", "give a file name; the folder is --out")
     done = _run_one(args, config, out, args.source, args.target, args.pair, preview=not args.no_preview)
     result = done["result"]
-    seconds = sum(result.timings.values())
+    seconds = result.timings["total"]
     _print(args, f"{result.pair.name}: {_format_metrics(result.metrics)}; chamfer "
                  f"{result.diagnostics['chamfer_before']:.4f} -> {result.diagnostics['chamfer_after']:.4f} m; "
                  f"{seconds:.1f} s; wrote {out}/")
@@ -249,7 +268,7 @@ def cmd_demo(args) -> int:
     after = result.metrics["EPE"]
     _print(args, f"demo: EPE {before * 1000:.1f} mm before -> {after * 1000:.1f} mm after "
                  f"({config['matcher']['name']} + {config['backend']['name']}, "
-                 f"{sum(result.timings.values()):.1f} s); outputs in {out}/")
+                 f"{result.timings['total']:.1f} s); outputs in {out}/")
     if config["matcher"]["name"] != "none" and not args.no_compare:
         _print(args, _demo_comparison(config, done["pair"], after, result.diagnostics["seed"]))
     return 0
@@ -409,8 +428,17 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
+    import time
+
+    from .progress import process_seconds
+
+    main_started = time.perf_counter()
+    # the command line (argv None): count the seconds before main too, from the process start
+    before_main = (process_seconds() or 0.0) if argv is None else 0.0
     parser = build_parser()
     args = parser.parse_args(argv)
+    global _CLOCK
+    _CLOCK = {"started": main_started - before_main, "main": main_started, "startup": before_main}
     debug = getattr(args, "debug", False)
     logging.basicConfig(level=logging.DEBUG if debug else logging.WARNING, format="%(levelname)s: %(message)s")
     if getattr(args, "quiet", False):
@@ -443,3 +471,4 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         warnings.showwarning = shown_before  # main() may run inside another program (the tests)
+        _CLOCK = None

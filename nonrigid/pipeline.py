@@ -503,33 +503,50 @@ def environment_versions() -> dict:
 
 
 def export_result(result: RegistrationResult, out_dir: str | os.PathLike, config: dict,
-                  export_cfg: ExportConfig | None = None, extra_report: dict | None = None) -> dict:
-    """Write every artefact of ``run`` into ``out_dir`` (each file atomically). Returns name -> path."""
+                  export_cfg: ExportConfig | None = None, extra_report: dict | None = None,
+                  started: float | None = None) -> dict:
+    """Write every artefact of ``run`` into ``out_dir`` (each file atomically). Returns name -> path.
+
+    ``report.json``'s ``timings_s`` are ``result.timings`` (seconds per stage) plus ``export`` (the files other
+    than the preview) and ``preview``; with ``started`` (a :func:`time.perf_counter` value: when the command
+    began) also ``total``, the seconds from then to just before report.json is written, and ``unaccounted``,
+    ``total`` minus the sum of the stages. ``result.timings`` is updated to what the report says.
+    """
     from .export import write_correspondences, write_flow, write_geometry
+    from .progress import bar, finish_timings
 
     export_cfg = export_cfg or build_dataclass(ExportConfig, config.get("export", {}), "export")
     out_dir = ensure_writable_dir(out_dir)
     pair = result.pair
+    t0 = time.perf_counter()
     warped = result.warped_src.detach().cpu()
     written: dict[str, str] = {}
+
+    with bar(desc="export", total=5, unit="file") as progress:
+        mesh_path = out_dir / export_cfg.mesh_name
+        written["warped_source"] = str(write_geometry(mesh_path, warped.numpy(), pair.src_mesh))
+        progress.update()
+        flow_path = out_dir / "flow.npy"
+        write_flow(flow_path, result.flow.detach().cpu().numpy())
+        written["flow"] = str(flow_path)
+        progress.update()
+        corr_path = out_dir / "correspondences.npz"
+        write_correspondences(corr_path, _cpu_corr(result.correspondences), pair=pair.name,
+                              matcher=config["matcher"]["name"])
+        written["correspondences"] = str(corr_path)
+        progress.update()
+        deformation_path = out_dir / "deformation.pt"
+        result.deformation.save(deformation_path)
+        written["deformation"] = str(deformation_path)
+        progress.update()
+        if result.metrics is not None:
+            write_json(out_dir / "metrics.json", result.metrics)
+            written["metrics"] = str(out_dir / "metrics.json")
+        progress.update()
+    timings = dict(result.timings)
+    timings["export"] = time.perf_counter() - t0
+
     t0 = time.perf_counter()
-
-    mesh_path = out_dir / export_cfg.mesh_name
-    written["warped_source"] = str(write_geometry(mesh_path, warped.numpy(), pair.src_mesh))
-    flow_path = out_dir / "flow.npy"
-    write_flow(flow_path, result.flow.detach().cpu().numpy())
-    written["flow"] = str(flow_path)
-    corr_path = out_dir / "correspondences.npz"
-    write_correspondences(corr_path, _cpu_corr(result.correspondences), pair=pair.name,
-                          matcher=config["matcher"]["name"])
-    written["correspondences"] = str(corr_path)
-    deformation_path = out_dir / "deformation.pt"
-    result.deformation.save(deformation_path)
-    written["deformation"] = str(deformation_path)
-    if result.metrics is not None:
-        write_json(out_dir / "metrics.json", result.metrics)
-        written["metrics"] = str(out_dir / "metrics.json")
-
     preview_note = "disabled"
     if export_cfg.preview:
         from .viz import render_preview
@@ -547,8 +564,7 @@ def export_result(result: RegistrationResult, out_dir: str | os.PathLike, config
         except RuntimeError as exc:  # no OpenGL at all: say so, do not fail the registration
             preview_note = f"skipped: {exc}"
             warnings.warn(f"preview skipped: {exc}")
-    timings = dict(result.timings)
-    timings["export"] = time.perf_counter() - t0
+    timings["preview"] = time.perf_counter() - t0
 
     report = {
         "pair": pair.name,
@@ -565,6 +581,7 @@ def export_result(result: RegistrationResult, out_dir: str | os.PathLike, config
     }
     if extra_report:
         report.update(extra_report)
+    report["timings_s"] = result.timings = finish_timings(timings, started)  # the last thing measured
     write_json(out_dir / "report.json", report)
     written["report"] = str(out_dir / "report.json")
     return written
