@@ -162,6 +162,33 @@ def _count(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def _kpconv_calls(model) -> dict:
+    """KPConv calls and kernel-influence evaluations of one backbone forward (the per-forward influence cache)."""
+    import diffpcr.kpconv as kp
+    from diffpcr.preprocess import calibrate_neighbour_limits
+
+    counts = {"kpconv_calls_per_forward": 0, "influence_evaluations_per_forward": 0}
+    originals = (kp.kpconv, kp.kernel_influence)
+
+    def counted(fn, key):
+        def call(*a, **k):
+            counts[key] += 1
+            return fn(*a, **k)
+        return call
+
+    gen = torch.Generator().manual_seed(0)
+    src, tgt = torch.rand(3000, 3, generator=gen), torch.rand(3000, 3, generator=gen)
+    model.cfg.backbone.neighbour_limits = calibrate_neighbour_limits([(src, tgt)], model.cfg.backbone)
+    kp.kpconv = counted(originals[0], "kpconv_calls_per_forward")
+    kp.kernel_influence = counted(originals[1], "influence_evaluations_per_forward")
+    try:
+        with torch.no_grad():
+            model.eval().encode(model.build_batch([src], [tgt]))
+    finally:
+        kp.kpconv, kp.kernel_influence = originals
+    return counts
+
+
 def diffpcr_params(args) -> dict:
     from diffpcr.config import DenoiserConfig, presets
     from diffpcr.denoiser import Denoiser
@@ -174,8 +201,9 @@ def diffpcr_params(args) -> dict:
                "denoiser": _count(model.denoiser), "total": _count(model)}
         no_t = DenoiserConfig(**{**vars(cfg.denoiser), "use_timestep": False})
         row["denoiser_without_timestep"] = _count(Denoiser(no_t))
+        row.update(_kpconv_calls(model))
         out[name] = row
-        print(f"{name}: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in row.items()))
+        print(f"{name}: " + ", ".join(f"{k} {v / 1e6:.2f} M" if v > 1000 else f"{k} {v}" for k, v in row.items()))
     return out
 
 
