@@ -398,7 +398,9 @@ def moose_convert(args) -> dict:
                                      np.zeros(len(pixels))], axis=1)
         dist_half, _ = cKDTree(shifted).query(ref[raw_key])
         nodes, _ = cKDTree(pixels).query(ref[node_key][0])
+        raw = np.asarray(ref[raw_key], dtype=np.float64)
         out[side] = {"pixel_points": len(pixels), "raw_points": len(ref[raw_key]),
+                     "raw_nn_spacing_median_m": float(np.median(cKDTree(raw).query(raw, k=2)[0][:, 1])),
                      "raw_to_pixels_median_m": float(np.median(dist)),
                      "raw_to_pixels_p99_m": float(np.percentile(dist, 99)),
                      "raw_exactly_on_a_pixel_share": float(np.mean(dist == 0)),
