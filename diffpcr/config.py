@@ -260,6 +260,13 @@ class TrainConfig:
     """Uniform point noise amplitude a, (u − 0.5)·a, in metres."""
     seed: int = 0
     """Seed of the training run."""
+    cache_preprocessing: bool = False
+    """Compute each training pair's grids and neighbour indices once, on its unaugmented clouds, and reuse them
+    in every epoch (``diffpcr.data``): much less preprocessing per step, but the grids and neighbourhoods no
+    longer follow the augmentation (docs/DIFFPCR.md "Training throughput"), so it is off by default."""
+    cache_max_mb: float = 4096.0
+    """Memory the preprocessing cache may hold per data-loading process (MB); pairs beyond it are preprocessed
+    every time."""
 
 
 _SECTIONS = {

@@ -15,7 +15,19 @@ Augmentation (docs/DIFFPCR.md §R1, Lepard's 4DMatch loader), in float64:
   loader the flow is recomputed as (deformed source) − (noisy source), so the GT target positions do not move.
 
 Randomness is a function of (seed, epoch, index) only, so a resumed run and any number of loader workers see the
-same samples.
+same samples. An item may be the index alone (the epoch of :meth:`FourDMatchPairs.set_epoch`) or an
+``(epoch, index)`` tuple, which lets persistent loader workers serve every epoch.
+
+Preprocessing cache (``cache_preprocessing``, ``TrainConfig.cache_preprocessing``; docs/DIFFPCR.md "Training
+throughput"): each sample then carries the :class:`~diffpcr.preprocess.CloudTopology` of its two *unaugmented*
+clouds (grid memberships and neighbour indices, computed once per pair and kept in memory) and :func:`collate`
+assembles the batch from the augmented points over it (``preprocess.assemble_batch``) instead of searching
+again. Without augmentation the batch is the same, tensor for tensor. With augmentation the points, the flow and
+the rigid motion are the same as without the cache, but the grids and neighbourhoods are those of the
+unaugmented clouds: the voxel lattice turns with a rotated cloud instead of staying in the world frame, and the
+memberships of points within the noise amplitude of a voxel face or of a neighbourhood's radius are those of the
+noise-free points. A pair with a cloud cut to ``max_points`` (a new subset every epoch) gets its topology
+computed each time and not stored.
 """
 
 from __future__ import annotations
@@ -23,6 +35,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
 import numpy as np
 import torch
 
@@ -33,7 +47,7 @@ from nonrigid.ops.se3 import uniform_euler_rotation
 from nonrigid.types import PointCloudPair
 
 from .config import BackboneConfig, DiffPCRConfig
-from .preprocess import KPBatch, build_batch
+from .preprocess import KPBatch, assemble_batch, build_batch, cloud_topology, used_upsample_levels
 
 __all__ = [
     "SPLIT_NAMES",
@@ -76,6 +90,8 @@ class PairSample:
         s2t_flow: (N, 3) non-rigid flow of the source points (R(src + s2t_flow) + t ≈ target frame).
         rot: (3, 3), trans: (3,) the rigid part.
         name: the pair's name relative to its split folder.
+        topology: (source, target) ``CloudTopology`` of the unaugmented clouds when the dataset caches its
+            preprocessing, else None (``collate`` then searches grids and neighbours itself).
     """
 
     src: torch.Tensor
@@ -84,6 +100,7 @@ class PairSample:
     rot: torch.Tensor
     trans: torch.Tensor
     name: str
+    topology: Optional[tuple] = None
 
 
 @dataclass
@@ -169,47 +186,81 @@ class FourDMatchPairs(torch.utils.data.Dataset):
         cfg: the matcher config (``backbone.max_points`` caps each cloud at load time, ``train.augment_*``).
         augment: apply :func:`augment_pair` (training) or not (validation, calibration).
         seed: base seed; the sample of (epoch, index) is a pure function of (seed, epoch, index).
+        cache_preprocessing: attach each pair's unaugmented ``CloudTopology`` (module docstring), computed once
+            per pair and kept while the cache holds less than ``train.cache_max_mb``; needs
+            ``backbone.neighbour_limits`` by the first item.
     """
 
-    def __init__(self, root: str | Path, cfg: DiffPCRConfig, *, augment: bool, seed: int = 0):
+    def __init__(self, root: str | Path, cfg: DiffPCRConfig, *, augment: bool, seed: int = 0,
+                 cache_preprocessing: bool = False):
         self.root = Path(root)
         self.refs: list[PairRef] = find_pairs(self.root)
         self.cfg = cfg
         self.augment = bool(augment)
         self.seed = int(seed)
         self.epoch = 0
+        self.cache_preprocessing = bool(cache_preprocessing)
+        self._topologies: dict = {}
+        self._cache_bytes = 0
 
     def __len__(self) -> int:
         return len(self.refs)
 
     def set_epoch(self, epoch: int) -> None:
-        """Select the epoch whose random draws (subsets, rotations, noise) ``__getitem__`` returns."""
+        """Select the epoch whose random draws (subsets, rotations, noise) ``__getitem__(index)`` returns."""
         self.epoch = int(epoch)
 
-    def _load_seed(self) -> int:
+    def _load_seed(self, epoch: Optional[int] = None) -> int:
         # Training draws a new random subset of an oversized cloud each epoch (the official loader draws one per
         # access); evaluation keeps the name-seeded subset of load_4dmatch_npz.
         if not self.augment:
             return self.seed
-        return int(np.random.SeedSequence([self.seed, self.epoch]).generate_state(1)[0])
+        epoch = self.epoch if epoch is None else int(epoch)
+        return int(np.random.SeedSequence([self.seed, epoch]).generate_state(1)[0])
 
-    def load_pair(self, index: int) -> PointCloudPair:
-        """The pair ``index`` as loaded (capped at ``backbone.max_points``, no augmentation)."""
+    def load_pair(self, index: int, epoch: Optional[int] = None) -> PointCloudPair:
+        """The pair ``index`` as loaded in ``epoch`` (default: the current one), capped at ``backbone.max_points``,
+        no augmentation."""
         ref = self.refs[index]
-        return load_4dmatch_npz(ref.path, max_points=self.cfg.backbone.max_points, seed=self._load_seed(),
+        return load_4dmatch_npz(ref.path, max_points=self.cfg.backbone.max_points, seed=self._load_seed(epoch),
                                 name=ref.name)
 
-    def __getitem__(self, index: int) -> PairSample:
-        pair = self.load_pair(index)
+    def __getitem__(self, item) -> PairSample:
+        epoch, index = (int(item[0]), int(item[1])) if isinstance(item, (tuple, list)) else (self.epoch, int(item))
+        pair = self.load_pair(index, epoch)
         rot, trans = pair.gt_rigid()
         arrays = [x.double().numpy() for x in (pair.src, pair.tgt, pair.gt_s2t_flow, rot, trans)]
         if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, int(index)])
+            rng = np.random.default_rng([self.seed, epoch, index])
             t = self.cfg.train
             arrays = augment_pair(*arrays, rng=rng, rotation_prob=t.augment_rotation_prob, noise=t.augment_noise,
                                   rotation_deg=t.augment_rotation_deg)
         src, tgt, flow, rot, trans = (torch.from_numpy(np.ascontiguousarray(x)).float() for x in arrays)
-        return PairSample(src=src, tgt=tgt, s2t_flow=flow, rot=rot, trans=trans.reshape(3), name=pair.name)
+        topology = self._topology(index, pair) if self.cache_preprocessing else None
+        return PairSample(src=src, tgt=tgt, s2t_flow=flow, rot=rot, trans=trans.reshape(3), name=pair.name,
+                          topology=topology)
+
+    def _topology(self, index: int, pair: PointCloudPair) -> tuple:
+        """The (source, target) topology of the unaugmented pair: from the cache, or computed (and stored when
+        neither cloud was cut to ``max_points`` and the cache has room)."""
+        found = self._topologies.get(index)
+        if found is not None:
+            return found
+        backbone = self.cfg.backbone
+        levels = used_upsample_levels(backbone)
+        found = (cloud_topology(pair.src, backbone, levels), cloud_topology(pair.tgt, backbone, levels))
+        cap = backbone.max_points
+        capped = bool(cap) and max(pair.src.shape[0], pair.tgt.shape[0]) >= int(cap)
+        size = sum(t.nbytes for t in found)
+        if not capped and self._cache_bytes + size <= float(self.cfg.train.cache_max_mb) * 1e6:
+            self._topologies[index] = found
+            self._cache_bytes += size
+        return found
+
+    @property
+    def cache_stats(self) -> dict:
+        """{"pairs", "megabytes"} held by this process's preprocessing cache."""
+        return {"pairs": len(self._topologies), "megabytes": self._cache_bytes / 1e6}
 
     def clouds(self):
         """(src, tgt) of every pair in order, unaugmented: the input of ``calibrate_neighbour_limits``."""
@@ -219,10 +270,16 @@ class FourDMatchPairs(torch.utils.data.Dataset):
 
 
 def collate(samples: list[PairSample], cfg: BackboneConfig) -> TrainBatch:
-    """Stack B samples into a :class:`TrainBatch` (``build_batch`` with cfg's grids and neighbour limits)."""
+    """Stack B samples into a :class:`TrainBatch`: ``build_batch`` with cfg's grids and neighbour limits (upsample
+    neighbours only where the backbone reads them), or ``assemble_batch`` over the samples' topologies when every
+    sample carries one (the preprocessing cache)."""
     if not samples:
         raise ValueError("collate needs at least one sample, got 0")
-    kp = build_batch([s.src for s in samples], [s.tgt for s in samples], cfg)
+    src, tgt = [s.src for s in samples], [s.tgt for s in samples]
+    if all(s.topology is not None for s in samples):
+        kp = assemble_batch(src, tgt, [cloud for s in samples for cloud in s.topology], cfg)
+    else:
+        kp = build_batch(src, tgt, cfg, used_upsample_levels(cfg))
     return TrainBatch(
         kp=kp,
         dense_src=[s.src for s in samples],

@@ -162,7 +162,7 @@ def kernel_influence(
         query_points: (n, 3); support_points: (m, 3); neighbours: (n, K) int64 with shadow index m.
         kernel_points: (P, 3) offsets; extent: σ (metres).
         shadow_distance: coordinate of the appended shadow point (its influence is exactly 0).
-        max_gather_elements: chunk bound on the (c·K, P) float64 intermediates.
+        max_gather_elements: chunk bound on the (c·K, P) intermediates.
 
     Returns:
         (n, K, P) influences in the supports' dtype.
@@ -171,25 +171,24 @@ def kernel_influence(
     num_q, width = neighbours.shape
     num_kp = kernel_points.shape[0]
     with torch.no_grad():
-        # ‖r − x̃_k‖² = [r, ‖r‖², 1] · [−2 x̃_k, 1, ‖x̃_k‖²] as one small matmul, in float64: exact to far below
-        # float32 resolution even at d = 0 (the self-neighbour on the centre kernel point), and cheaper than the
-        # (c, K, P, 3) difference tensor.
-        f64 = torch.float64
-        kp = kernel_points.detach().to(dtype=f64, device=support_points.device)
-        rhs = torch.cat([-2.0 * kp.T, kp.new_ones(1, num_kp), (kp * kp).sum(dim=1)[None]])  # (5, P)
+        # ‖(y_j − x_i) − x̃_k‖ by direct differences (torch.cdist without the ‖a‖² − 2a·b + ‖b‖² expansion), in
+        # the points' dtype: no cancellation, so d = 0 (the self-neighbour on the centre kernel point) is exactly
+        # 0 and every influence is within float rounding of the float64 value; y_j − x_i of two nearby float32
+        # coordinates is exact (Sterbenz). Fused, it is several times cheaper than float64 intermediates.
+        dtype = support_points.dtype
+        kp = kernel_points.detach().to(dtype=dtype, device=support_points.device)
         shadow_pt = support_points.new_full((1, support_points.shape[1]), float(shadow_distance))
-        s_pad = torch.cat([support_points.detach(), shadow_pt]).to(f64)
-        q_all = query_points.detach().to(f64)
+        s_pad = torch.cat([support_points.detach(), shadow_pt])
+        q_all = query_points.detach().to(dtype)
         chunk = _chunk_rows(width, 2 * num_kp + 8, 0, max_gather_elements)
         out = []
         for start in range(0, num_q, chunk):
             nbr = neighbours[start:start + chunk]
             rel = (s_pad.index_select(0, nbr.reshape(-1)).view(-1, width, 3)
                    - q_all[start:start + chunk, None, :]).reshape(-1, 3)  # (c·K, 3)
-            lhs = torch.cat([rel, (rel * rel).sum(dim=1, keepdim=True), rel.new_ones(rel.shape[0], 1)], dim=1)
-            dist = (lhs @ rhs).clamp_min_(0.0).sqrt_()  # (c·K, P)
+            dist = torch.cdist(rel, kp, compute_mode="donot_use_mm_for_euclid_dist")  # (c·K, P)
             infl = dist.mul_(-1.0 / extent).add_(1.0).clamp_min_(0.0)
-            out.append(infl.to(support_points.dtype).view(nbr.shape[0], width, num_kp))
+            out.append(infl.view(nbr.shape[0], width, num_kp))
         if not out:
             return support_points.new_zeros(0, width, num_kp)
         return out[0] if len(out) == 1 else torch.cat(out)
@@ -280,7 +279,21 @@ def max_pool(features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     """
     _check_neighbours(neighbours, features.shape[0], "neighbours")
     x_pad = torch.cat([features, features.new_zeros(1, features.shape[1])])
-    return x_pad[neighbours].amax(dim=1)
+    if neighbours.shape[1] == 0:
+        return x_pad.new_zeros(neighbours.shape[0], features.shape[1])
+    with torch.no_grad():  # the support row holding each channel's maximum (the first slot on ties), slot by slot
+        values = x_pad.detach()
+        best = values.index_select(0, neighbours[:, 0])  # (n, C)
+        rows = neighbours[:, :1].expand(-1, features.shape[1]).clone()
+        for k in range(1, neighbours.shape[1]):
+            cand = values.index_select(0, neighbours[:, k])
+            better = cand > best
+            best = torch.where(better, cand, best)
+            rows = torch.where(better, neighbours[:, k:k + 1], rows)
+    # ... then one gather: the values of the (n, K, C) amax, with a backward that scatters (n, C) entries instead
+    # of masking the whole gathered tensor (the gradient goes to the first maximum where the amax splits it
+    # among exactly equal ones).
+    return x_pad.gather(0, rows)
 
 
 def nearest_upsample(features: torch.Tensor, upsamples: torch.Tensor) -> torch.Tensor:

@@ -45,7 +45,7 @@ from .diffusion import CosineSchedule, ddim_sample, q_sample, sample_timesteps
 from .gt import coarse_gt_flow, gt_warp, mutual_nn_matrix
 from .lepard import InitialMatch, LepardHead
 from .losses import focal_loss, lepard_loss, mutual_matches, total_loss
-from .preprocess import KPBatch, build_batch, cap_indices
+from .preprocess import KPBatch, build_batch, cap_indices, used_upsample_levels
 from .types import CoarseFeatures
 
 __all__ = [
@@ -136,9 +136,11 @@ class DiffPCR(nn.Module):
         return self.backbone(batch)
 
     def build_batch(self, src_list: list, tgt_list: list) -> KPBatch:
-        """``preprocess.build_batch`` of (N_i, 3) clouds in the model's dtype, on the model's device."""
+        """``preprocess.build_batch`` of (N_i, 3) clouds in the model's dtype, on the model's device (upsample
+        neighbours only at the levels the backbone reads)."""
         kp = build_batch([s.detach().to("cpu", self.dtype) for s in src_list],
-                         [t.detach().to("cpu", self.dtype) for t in tgt_list], self.cfg.backbone)
+                         [t.detach().to("cpu", self.dtype) for t in tgt_list], self.cfg.backbone,
+                         used_upsample_levels(self.cfg.backbone))
         return kp.to(self.device)
 
     def gt_targets(self, coarse: CoarseFeatures, batch: TrainBatch) -> tuple[torch.Tensor, torch.Tensor]:

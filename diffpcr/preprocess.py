@@ -58,6 +58,10 @@ __all__ = [
     "calibration_histogram_size",
     "cap_indices",
     "level_grid_sizes",
+    "used_upsample_levels",
+    "CloudTopology",
+    "cloud_topology",
+    "assemble_batch",
 ]
 
 _ARITHMETIC = {"float32": np.float32, "float64": np.float64}
@@ -176,6 +180,26 @@ def _grid_core(points: np.ndarray, dl: float, arithmetic: str) -> tuple[np.ndarr
     return sums / counts[:, None], inverse.astype(np.int64)
 
 
+_INF32_BITS = np.float32(np.inf).view(np.uint32)
+
+
+def _sort_by_distance_then_index(sq: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row of ``local`` ordered by (``sq``, ``local``) ascending, and which entries are finite (kept).
+
+    ``sq`` holds non-negative squared distances with +inf for the entries to drop. In float32 one sort of
+    uint64 keys (the float's bit pattern, monotone for non-negative floats, above the 32-bit index) gives the
+    order of ``np.lexsort((local, sq))`` at a fraction of its cost (and without two gathers); float64 distances
+    do not fit beside an index in 64 bits and take the lexsort.
+    """
+    if sq.dtype == np.float32 and (local.size == 0 or int(local.max()) < 2**32):
+        key = (sq.view(np.uint32).astype(np.uint64) << np.uint64(32)) | local.astype(np.uint64)
+        key.sort(axis=1)
+        keep = (key >> np.uint64(32)).astype(np.uint32) != _INF32_BITS
+        return (key & np.uint64(0xFFFFFFFF)).astype(np.int64), keep
+    order = np.lexsort((local, sq), axis=1)
+    return np.take_along_axis(local, order, axis=1), np.isfinite(np.take_along_axis(sq, order, axis=1))
+
+
 def _neighbours_core(
     queries: np.ndarray,
     supports: np.ndarray,
@@ -230,9 +254,7 @@ def _neighbours_core(
                 sq = np.where(keep, sq, np.inf)
                 # Ascending distance, ties (equal in the configured arithmetic; e.g. the barycentre of two points
                 # is equidistant from both) by ascending index: the reference's order of ties is unspecified.
-                order = np.lexsort((local, sq), axis=1)
-                local = np.take_along_axis(local, order, axis=1)
-                keep = np.take_along_axis(keep, order, axis=1)
+                local, keep = _sort_by_distance_then_index(sq, local)
                 block = np.where(keep, local + s_start, total_supports)
                 blocks.append(block if limit is None else block[:, :int(limit)])
         q_start += nq
@@ -381,11 +403,23 @@ def _check_cfg(cfg: BackboneConfig) -> None:
     _check_arithmetic(cfg.grid_arithmetic)
 
 
+def used_upsample_levels(cfg: BackboneConfig) -> tuple[int, ...]:
+    """The levels whose ``upsamples`` the backbone reads: its coarse head upsamples from the last level down to
+    ``coarse_level`` (levels coarse_level .. num_levels − 2); the finer ones are never used."""
+    return tuple(range(cfg.coarse_level, cfg.num_levels - 1))
+
+
+def _upsample_set(cfg: BackboneConfig, upsample_levels) -> set:
+    return set(range(cfg.num_levels - 1)) if upsample_levels is None else {int(level) for level in upsample_levels}
+
+
 def _build_pyramid(points: torch.Tensor, lengths: torch.Tensor, cfg: BackboneConfig,
-                   limits: list[int | None]) -> tuple[list, list, list, list, list]:
-    """Per-level points, neighbours, pools, upsamples and lengths of a stacked level-0 cloud set."""
+                   limits: list[int | None], upsample_levels=None) -> tuple[list, list, list, list, list]:
+    """Per-level points, neighbours, pools, upsamples and lengths of a stacked level-0 cloud set (upsamples only
+    at ``upsample_levels``, None = all; the others (n_l, 0))."""
     arith = cfg.grid_arithmetic
     dls = level_grid_sizes(cfg)
+    wanted = _upsample_set(cfg, upsample_levels)
     pts, nbrs, pools, ups, lens = [], [], [], [], []
     for level in range(cfg.num_levels):
         radius = cfg.conv_radius * dls[level]
@@ -395,12 +429,17 @@ def _build_pyramid(points: torch.Tensor, lengths: torch.Tensor, cfg: BackboneCon
         if level + 1 < cfg.num_levels:
             pooled, pooled_lengths = batch_grid_subsample(points, lengths, dls[level + 1], arith)
             pools.append(radius_neighbours(pooled, points, pooled_lengths, lengths, radius, limits[level], arith))
-            ups.append(radius_neighbours(points, pooled, lengths, pooled_lengths, 2.0 * radius, limits[level], arith))
+            if level in wanted:
+                ups.append(radius_neighbours(points, pooled, lengths, pooled_lengths, 2.0 * radius, limits[level],
+                                             arith))
+            else:
+                ups.append(torch.zeros(points.shape[0], 0, dtype=torch.long, device=points.device))
             points, lengths = pooled, pooled_lengths
     return pts, nbrs, pools, ups, lens
 
 
-def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg: BackboneConfig) -> KPBatch:
+def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg: BackboneConfig,
+                upsample_levels=None) -> KPBatch:
     """Stack B pairs (src0, tgt0, src1, tgt1, ...) and build the KPConv pyramid of ``cfg``.
 
     Args:
@@ -408,6 +447,9 @@ def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg:
             the first cloud's dtype is used for every level (float32 as in the reference).
         cfg: backbone config (grid sizes, radii, ``neighbour_limits`` K_l, ``grid_arithmetic``,
             ``subsample_input``). Inputs are not capped here: apply ``cap_indices`` beforehand.
+        upsample_levels: the levels whose upsample neighbours are searched (None = every level); the others get
+            an empty (N_l, 0) matrix. ``used_upsample_levels(cfg)`` are those the backbone reads: the finer
+            levels' upsample search (the largest after level 0's convolution neighbours) is then skipped.
 
     Returns:
         KPBatch (see its fields); tensors on the input device.
@@ -432,7 +474,7 @@ def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg:
     points = torch.cat(clouds)
     if cfg.subsample_input:
         points, lengths = batch_grid_subsample(points, lengths, cfg.first_subsampling_dl, cfg.grid_arithmetic)
-    pts, nbrs, pools, ups, lens = _build_pyramid(points, lengths, cfg, limits)
+    pts, nbrs, pools, ups, lens = _build_pyramid(points, lengths, cfg, limits, upsample_levels)
     return KPBatch(
         points=pts,
         neighbours=nbrs,
@@ -440,6 +482,185 @@ def build_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], cfg:
         upsamples=ups,
         lengths=lens,
         features=torch.ones(pts[0].shape[0], 1, dtype=dtype, device=device),
+        src_input=list(src_list),
+        tgt_input=list(tgt_list),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the pyramid of one cloud, kept apart from its coordinates (training's preprocessing cache)
+
+
+@dataclass
+class CloudTopology:
+    """What ``build_batch`` computes for one cloud besides coordinates: its grid memberships and neighbour
+    indices at every level, in the cloud's own indices (shadow = the level's number of supports).
+
+    With fixed ``neighbour_limits`` every level of ``build_batch`` is computed cloud by cloud, so a batch is
+    the stack of its clouds' topologies (:func:`assemble_batch`). Fields:
+        lengths: points per level; num_input: points of the input cloud.
+        memberships: the voxel of every point in the next grid, as ``grid_subsample(...).inverse``: input →
+            level 0 first when ``subsample_input``, then level l → l + 1 for l = 0 .. L − 2.
+        neighbours: L arrays (n_l, K_l) into level l; pools: L − 1 arrays (n_{l+1}, K_l) into level l;
+            upsamples: L − 1 arrays (n_l, K_l) into level l + 1, or (n_l, 0) where not searched.
+    Indices are stored as uint16 where the level they point into has at most 65 535 points, else int32.
+    """
+
+    lengths: tuple
+    num_input: int
+    memberships: list
+    neighbours: list
+    pools: list
+    upsamples: list
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the stored arrays."""
+        return sum(int(a.nbytes) for group in (self.memberships, self.neighbours, self.pools, self.upsamples)
+                   for a in group)
+
+
+def _compact(block: np.ndarray, num_supports: int) -> np.ndarray:
+    return block.astype(np.uint16 if num_supports <= np.iinfo(np.uint16).max else np.int32)
+
+
+def _as_input_dtype(bary: np.ndarray, dtype: torch.dtype) -> np.ndarray:
+    """float64 barycentres rounded to the points' dtype exactly as ``batch_grid_subsample`` stores them."""
+    return torch.from_numpy(bary).to(dtype).numpy()
+
+
+def cloud_topology(points: torch.Tensor, cfg: BackboneConfig, upsample_levels=None) -> CloudTopology:
+    """The :class:`CloudTopology` of one cloud (the same grids and neighbour searches as ``build_batch``).
+
+    Args:
+        points: (N, 3) float, N ≥ 1 (on the CPU or not; computed in numpy).
+        cfg: backbone config with ``neighbour_limits`` set (without limits a matrix's width is the largest count
+            in the batch, which no single cloud knows).
+        upsample_levels: as ``build_batch``.
+    """
+    _as_points(points, "points")
+    if points.shape[0] == 0:
+        raise ValueError("cloud_topology needs at least one point, got (0, 3)")
+    _check_cfg(cfg)
+    limits = _check_limits(cfg)
+    if any(k is None for k in limits):
+        raise ValueError("cloud_topology needs backbone.neighbour_limits (calibrate them first)")
+    arith, dtype = cfg.grid_arithmetic, points.dtype
+    dls = level_grid_sizes(cfg)
+    wanted = _upsample_set(cfg, upsample_levels)
+    p = _numpy(points)
+    num_input = int(p.shape[0])
+    memberships: list = []
+    if cfg.subsample_input:
+        bary, inverse = _grid_core(p, cfg.first_subsampling_dl, arith)
+        memberships.append(inverse)
+        p = _as_input_dtype(bary, dtype)
+    lengths, nbrs, pools, ups = [], [], [], []
+    for level in range(cfg.num_levels):
+        radius = cfg.conv_radius * dls[level]
+        n = int(p.shape[0])
+        lengths.append(n)
+        nbrs.append(_compact(_neighbours_core(p, p, [n], [n], radius, limits[level], arith), n))
+        if level + 1 < cfg.num_levels:
+            bary, inverse = _grid_core(p, dls[level + 1], arith)
+            memberships.append(inverse)
+            nxt = _as_input_dtype(bary, dtype)
+            m = int(nxt.shape[0])
+            pools.append(_compact(_neighbours_core(nxt, p, [m], [n], radius, limits[level], arith), n))
+            if level in wanted:
+                ups.append(_compact(_neighbours_core(p, nxt, [n], [m], 2.0 * radius, limits[level], arith), m))
+            else:
+                ups.append(np.zeros((n, 0), dtype=np.uint16))
+            p = nxt
+    memberships = [_compact(inv, int(inv.max()) + 1) for inv in memberships]
+    return CloudTopology(tuple(lengths), num_input, memberships, nbrs, pools, ups)
+
+
+def _barycentres(points: np.ndarray, memberships: list, voxels: list) -> np.ndarray:
+    """float64 barycentres of stacked clouds over per-cloud memberships, as ``_grid_core`` accumulates them."""
+    offsets = np.cumsum([0, *voxels[:-1]])
+    inverse = np.concatenate([m.astype(np.int64) + o for m, o in zip(memberships, offsets)])
+    total = int(sum(voxels))
+    counts = np.bincount(inverse, minlength=total)
+    p64 = points.astype(np.float64, copy=False)
+    sums = np.stack([np.bincount(inverse, weights=p64[:, a], minlength=total) for a in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def _stack_indices(blocks: list, supports: list) -> np.ndarray:
+    """Per-cloud local index matrices as one global matrix (shadow = the total number of supports)."""
+    total = int(sum(supports))
+    width = blocks[0].shape[1]
+    out = np.empty((sum(b.shape[0] for b in blocks), width), dtype=np.int64)
+    row = s_start = 0
+    for block, ns in zip(blocks, supports):
+        b = block.astype(np.int64)
+        out[row:row + b.shape[0]] = np.where(b < ns, b + s_start, total)
+        row += b.shape[0]
+        s_start += int(ns)
+    return out
+
+
+def assemble_batch(src_list: list[torch.Tensor], tgt_list: list[torch.Tensor], topologies: list,
+                   cfg: BackboneConfig) -> KPBatch:
+    """The ``KPBatch`` of B pairs from their clouds and their clouds' topologies, without any grid or
+    neighbour search.
+
+    Args:
+        src_list, tgt_list: as ``build_batch``.
+        topologies: 2B :class:`CloudTopology` in stacking order (src0, tgt0, src1, tgt1, ...).
+        cfg: the backbone config the topologies were computed with.
+
+    The coarser levels' points are the barycentres of the given points over the stored memberships. For
+    topologies computed from these very clouds the batch equals ``build_batch(src_list, tgt_list, cfg,
+    upsample_levels)`` tensor for tensor; for clouds moved since (training's augmentation, docs/DIFFPCR.md) it is
+    the batch whose grids and neighbourhoods are those of the clouds the topologies came from.
+    """
+    if len(src_list) != len(tgt_list) or len(src_list) == 0:
+        raise ValueError(f"assemble_batch needs B >= 1 sources and as many targets, got {len(src_list)} and "
+                         f"{len(tgt_list)}")
+    clouds = [c for pair in zip(src_list, tgt_list) for c in pair]
+    if len(topologies) != len(clouds):
+        raise ValueError(f"assemble_batch needs one topology per cloud ({len(clouds)}), got {len(topologies)}")
+    first = _as_points(clouds[0], "src_list[0]")
+    dtype, device = first.dtype, first.device
+    for i, (cloud, top) in enumerate(zip(clouds, topologies)):
+        _as_points(cloud, f"cloud {i}")
+        if cloud.shape[0] != top.num_input or len(top.lengths) != cfg.num_levels:
+            raise ValueError(f"cloud {i} has {cloud.shape[0]} points and the config {cfg.num_levels} levels; its "
+                             f"topology was made for {top.num_input} points and {len(top.lengths)} levels")
+    stacked = torch.cat([c.to(device=device, dtype=dtype) for c in clouds])
+    p = _numpy(stacked)
+    shift = 0
+    if cfg.subsample_input:
+        p = _as_input_dtype(_barycentres(p, [t.memberships[0] for t in topologies],
+                                         [t.lengths[0] for t in topologies]), dtype)
+        shift = 1
+    level_points = [p]
+    for level in range(cfg.num_levels - 1):
+        bary = _barycentres(level_points[-1], [t.memberships[level + shift] for t in topologies],
+                            [t.lengths[level + 1] for t in topologies])
+        level_points.append(_as_input_dtype(bary, dtype))
+    sizes = [[t.lengths[level] for t in topologies] for level in range(cfg.num_levels)]
+
+    def tensor(x: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(x).to(device)
+
+    points = [stacked if level == 0 and not cfg.subsample_input else tensor(np.ascontiguousarray(x))
+              for level, x in enumerate(level_points)]
+    neighbours = [tensor(_stack_indices([t.neighbours[level] for t in topologies], sizes[level]))
+                  for level in range(cfg.num_levels)]
+    pools = [tensor(_stack_indices([t.pools[level] for t in topologies], sizes[level]))
+             for level in range(cfg.num_levels - 1)]
+    upsamples = [tensor(_stack_indices([t.upsamples[level] for t in topologies], sizes[level + 1]))
+                 for level in range(cfg.num_levels - 1)]
+    return KPBatch(
+        points=points,
+        neighbours=neighbours,
+        pools=pools,
+        upsamples=upsamples,
+        lengths=[torch.tensor(s, dtype=torch.long, device=device) for s in sizes],
+        features=torch.ones(points[0].shape[0], 1, dtype=dtype, device=device),
         src_input=list(src_list),
         tgt_input=list(tgt_list),
     )
@@ -474,7 +695,7 @@ def calibrate_neighbour_limits(samples: Iterable, cfg: BackboneConfig) -> list[i
             points, lengths = batch_grid_subsample(points, lengths, cfg.first_subsampling_dl, cfg.grid_arithmetic)
         # Uncapped neighbours; sizes >= hist_n fall out of the histogram exactly as the reference's cap at hist_n
         # followed by bincount(...)[:hist_n] drops them.
-        _, nbrs, _, _, _ = _build_pyramid(points, lengths, cfg, [None] * cfg.num_levels)
+        _, nbrs, _, _, _ = _build_pyramid(points, lengths, cfg, [None] * cfg.num_levels, upsample_levels=())
         for level, nbr in enumerate(nbrs):
             counts = (nbr < nbr.shape[0]).sum(dim=1).cpu().numpy()
             hists[level] += np.bincount(counts, minlength=hist_n)[:hist_n]

@@ -71,6 +71,7 @@ class TrainOptions:
         val_limit: at most this many validation pairs (None = all); workers: DataLoader processes;
         save_every: also write ``last.pt`` every this many steps (0 = per epoch and at the end);
         progress: a tqdm bar on rank 0.
+        threads: torch threads of the training process (None: torch's default); loader workers use one each.
         eval: how validation scores the matches: the ``eval`` section of ``nonrigid run``/``eval``
             (``nonrigid.pipeline.EvalConfig``; ``--set eval.match_thresh=...``). None: the settings the resumed
             checkpoint recorded, else the pipeline's defaults.
@@ -89,6 +90,7 @@ class TrainOptions:
     save_every: int = 0
     progress: bool = True
     eval: Optional[EvalConfig] = None
+    threads: Optional[int] = None
 
 
 @dataclass
@@ -422,6 +424,8 @@ class _Run:
     max_steps: int
     log: _StepLog
     eval_cfg: EvalConfig
+    items: "_EpochItems"
+    loader: object
 
 
 def _save(run: _Run, name: str) -> None:
@@ -451,20 +455,45 @@ def _validate_and_keep_best(run: _Run) -> None:
         _save(run, "best.pt")
 
 
-def _train_epoch(run: _Run, collate_fn) -> bool:
-    """The current epoch's remaining batches, one step each; True when ``max_steps`` ends the run inside it."""
+class _EpochItems:
+    """The loader's sampler: the current epoch's remaining ``(epoch, index)`` items, refilled every epoch. The
+    items carry their epoch, so one DataLoader with persistent workers serves the whole run and the workers keep
+    their preprocessing cache (``train.cache_preprocessing``) from epoch to epoch."""
+
+    def __init__(self) -> None:
+        self.items: list = []
+
+    def __iter__(self):
+        return iter(list(self.items))
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+def _worker_init(_worker_id: int) -> None:
+    """One torch thread per loader worker: the workers' numpy/scipy preprocessing should not fight the training
+    step for the cores."""
+    torch.set_num_threads(1)
+
+
+def _make_loader(train_set: FourDMatchPairs, items: _EpochItems, batch_size: int, collate_fn, workers: int):
     from torch.utils.data import DataLoader
 
+    return DataLoader(train_set, batch_size=batch_size, sampler=items, collate_fn=collate_fn,
+                      num_workers=int(workers), persistent_workers=int(workers) > 0,
+                      worker_init_fn=_worker_init if int(workers) > 0 else None)
+
+
+def _train_epoch(run: _Run) -> bool:
+    """The current epoch's remaining batches, one step each; True when ``max_steps`` ends the run inside it."""
     tc, state, device = run.cfg.train, run.state, run.dist_info.device
     params = [p for p in run.model.parameters() if p.requires_grad]
     clip = float("inf") if tc.grad_clip_norm is None else float(tc.grad_clip_norm)
     epoch = state.epoch
     run.sampler.set_epoch(epoch)
     run.train_set.set_epoch(epoch)
-    indices = list(run.sampler)[state.batch_in_epoch * tc.batch_size:]
-    loader = DataLoader(run.train_set, batch_size=tc.batch_size, sampler=indices, collate_fn=collate_fn,
-                        num_workers=run.opts.workers)
-    for batch in loader:
+    run.items.items = [(epoch, int(i)) for i in list(run.sampler)[state.batch_in_epoch * tc.batch_size:]]
+    for batch in run.loader:
         if state.step >= run.max_steps:
             return True
         batch = batch.to(device)
@@ -498,13 +527,18 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     from torch.utils.data.distributed import DistributedSampler
 
     dist_info = init_distributed(opts.device)
+    if opts.threads is not None:
+        if int(opts.threads) < 1:
+            raise InputError("--threads", f"must be >= 1, got {opts.threads}")
+        torch.set_num_threads(int(opts.threads))
     out = Path(opts.out)
     cfg, ckpt = _run_config(cfg, opts)
     eval_cfg = _eval_settings(opts, ckpt)
     tc = cfg.train
 
     train_root = split_root(opts.data, "train")
-    train_set = FourDMatchPairs(train_root, cfg, augment=True, seed=tc.seed)
+    train_set = FourDMatchPairs(train_root, cfg, augment=True, seed=tc.seed,
+                                cache_preprocessing=tc.cache_preprocessing)
     val_root = _val_root(opts)
     val_set = FourDMatchPairs(val_root, cfg, augment=False, seed=tc.seed) if val_root is not None else None
     if dist_info.main:
@@ -531,10 +565,12 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     model.train()
     log = _StepLog(out / "train_log.jsonl", dist_info,
                    total=max(0, min(max_steps, tc.epochs * batches_per_epoch) - state.step), progress=opts.progress)
+    items = _EpochItems()
+    loader = _make_loader(train_set, items, tc.batch_size, collate_fn, opts.workers)
     run = _Run(cfg, opts, dist_info, out, model, net, optimizer, scheduler, state, train_set, val_set, data_record,
-               sampler, max_steps, log, eval_cfg)
+               sampler, max_steps, log, eval_cfg, items, loader)
     while state.epoch < tc.epochs and state.step < max_steps:
-        if _train_epoch(run, collate_fn):
+        if _train_epoch(run):
             break
         scheduler.step()
         state.epoch += 1
@@ -590,7 +626,7 @@ def _handler(args) -> int:
         data=Path(data), out=Path(out), val_data=Path(val_data) if val_data else None,
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
-        save_every=args.save_every, progress=not args.quiet, eval=eval_cfg,
+        save_every=args.save_every, progress=not args.quiet, eval=eval_cfg, threads=args.threads,
     )
     if opts.val_steps < 0:
         raise InputError("--val-steps", f"must be >= 0, got {opts.val_steps}")
@@ -617,7 +653,10 @@ def register_cli(subparsers, parents: list) -> None:
     p.add_argument("--resume", default=None, help="continue from a checkpoint (last.pt)")
     p.add_argument("--val-steps", type=int, default=5, help="reverse steps of the validation sampler (default 5)")
     p.add_argument("--val-limit", type=int, default=None, help="validate on at most this many pairs")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="DataLoader worker processes (default 0); each uses one torch thread")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads of the training process (default: torch's; 1 is faster on a loaded machine)")
     p.add_argument("--save-every", type=int, default=0, help="also write last.pt every N steps")
     p.set_defaults(func=_handler)
 

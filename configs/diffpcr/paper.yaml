@@ -107,4 +107,6 @@ train:
   augment_rotation_deg: 180.0
   augment_noise: 0.002
   seed: 0
+  cache_preprocessing: false
+  cache_max_mb: 4096.0
 preset: paper

@@ -52,7 +52,7 @@ def test_shape_transfer_alien_to_ortiz(testdata, tmp_path):
     out = tmp_path / "transfer"
     src_path, tgt_path = testdata / "ndp_shape_transfer/AlienSoldier.ply", testdata / "ndp_shape_transfer/Ortiz.ply"
     # chamfer-only NDP: the shipped matcher's matches between two different characters are consistent but
-    # wrong, and the default robust back-end follows them (chamfer 0.213 -> 0.199 m; docs/PRUNING.md)
+    # wrong, and the default robust back-end follows them (docs/PRUNING.md; the run: docs/pruning_numbers.json)
     assert main(["run", "--source", str(src_path), "--target", str(tgt_path), "--out", str(out), "--quiet",
                  "--no-preview", "--matcher", "none"]) == 0
     report = json.loads((out / "report.json").read_text())

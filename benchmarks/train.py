@@ -1,0 +1,416 @@
+"""Training throughput of the Diff-PCR matcher: where one step's time goes, and steps per hour.
+
+    python -m benchmarks.train profile --data DATA/s4dm_train_small --steps 6 [--loader] --out docs/train_profile.json
+    nonrigid bench --only train [--data-4dmatch DIR] [--repeats N]
+
+Both run training steps of the ``small`` preset (batch 2, augmentation on, one torch thread) through the code
+``nonrigid train`` runs (``FourDMatchPairs.__getitem__``, ``data.collate``, ``train.train_step``) on three
+paths (:data:`PATHS`), interleaved step by step in one process on the same samples, so that the machine's load
+hits them alike: the code before the throughput work ("before"), the default path ("after") and the default
+path with ``train.cache_preprocessing`` in its steady state ("after+cache"). The first step of each path is a
+warm-up, not counted.
+
+``profile`` times the sections of every step with perf_counter around the existing functions: loading and
+augmenting the pairs, grid subsampling and radius neighbours inside ``collate`` (the rest of ``collate`` apart:
+with the cache, assembling the batch), the backbone, the ground truth E⁰, the Lepard head (transformer +
+matching), the denoiser, the losses, the optimiser, and backward (with gradient clipping: what ``train_step``
+spends outside the forward and the optimiser). The JSON also holds every step's row, torch.profiler's heaviest
+operators of one step per path and, with ``--loader``, ``nonrigid train`` itself with 0 and 1 loader workers.
+
+``bench --only train`` (on request) reports ``train.steps_per_hour`` of the default path and its ratio to the
+"before" path (and the same for the cached path). The data: the ``train`` split of ``--data-4dmatch`` (its ``val``
+split when it has no ``train``), else ``DATA/s4dm_train_small``; only the cloud sizes matter for the timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import torch
+
+__all__ = ["PATHS", "SECTIONS", "measure_paths", "measure_loader", "bench_train", "main"]
+
+SECTIONS = ("load", "grid_subsample", "neighbours", "collate_other", "backbone", "gt", "lepard", "denoiser",
+            "losses", "forward_other", "backward", "optimizer")
+"""Sections of one step, in the order of the breakdown table (seconds each)."""
+
+
+class _Clock:
+    """Accumulates perf_counter seconds per section name."""
+
+    def __init__(self) -> None:
+        self.seconds: dict = {}
+
+    def add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+
+    def wrap(self, name: str, fn):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.add(name, time.perf_counter() - t0)
+
+        return timed
+
+    def take(self) -> dict:
+        out, self.seconds = self.seconds, {}
+        return out
+
+
+@contextlib.contextmanager
+def _instrumented(model, optimizer, clock: _Clock):
+    """perf_counter sections around the functions one training step calls (module docstring); undone on exit."""
+    import diffpcr.model as model_module
+    import diffpcr.preprocess as preprocess
+
+    patched = [(preprocess, "batch_grid_subsample"), (preprocess, "radius_neighbours"),
+               (model_module, "lepard_loss"), (model_module, "focal_loss"), (model_module, "total_loss")]
+    names = {"batch_grid_subsample": "grid_subsample", "radius_neighbours": "neighbours", "lepard_loss": "losses",
+             "focal_loss": "losses", "total_loss": "losses"}
+    saved = [(mod, attr, getattr(mod, attr)) for mod, attr in patched]
+    handles = []
+    starts: dict = {}
+
+    def pre(name):
+        def hook(*_):
+            starts[name] = time.perf_counter()
+        return hook
+
+    def post(name):
+        def hook(*_):
+            clock.add(name, time.perf_counter() - starts.pop(name))
+        return hook
+
+    try:
+        for mod, attr, fn in saved:
+            setattr(mod, attr, clock.wrap(names[attr], fn))
+        model.gt_targets = clock.wrap("gt", model.gt_targets)  # an instance attribute: training_step calls it
+        for name, module in (("forward", model), ("backbone", model.backbone), ("lepard", model.lepard),
+                             ("denoiser", model.denoiser)):
+            handles.append(module.register_forward_pre_hook(pre(name)))
+            handles.append(module.register_forward_hook(post(name)))
+        handles.append(optimizer.register_step_pre_hook(pre("optimizer")))
+        handles.append(optimizer.register_step_post_hook(post("optimizer")))
+        yield
+    finally:
+        for mod, attr, fn in saved:
+            setattr(mod, attr, fn)
+        del model.gt_targets
+        for handle in handles:
+            handle.remove()
+
+
+PATHS = ("before", "after", "after+cache")
+"""The training paths a measurement compares: the code before the throughput work ("before": float64 kernel
+influences, the amax max-pool, the lexsort neighbour order, every upsample level searched), the default path
+now ("after"), and that path with ``train.cache_preprocessing`` ("after+cache", its cache filled beforehand: the
+steady state from the second epoch on)."""
+
+
+def _legacy_influence(query_points, support_points, neighbours, kernel_points, extent, *, shadow_distance=1e6,
+                      max_gather_elements=2**25):
+    """``kpconv.kernel_influence`` as it was: one float64 (c·K, 5) @ (5, P) product per chunk."""
+    from diffpcr.kpconv import _chunk_rows
+
+    num_q, width = neighbours.shape
+    num_kp = kernel_points.shape[0]
+    with torch.no_grad():
+        f64 = torch.float64
+        kp = kernel_points.detach().to(dtype=f64, device=support_points.device)
+        rhs = torch.cat([-2.0 * kp.T, kp.new_ones(1, num_kp), (kp * kp).sum(dim=1)[None]])
+        shadow_pt = support_points.new_full((1, support_points.shape[1]), float(shadow_distance))
+        s_pad = torch.cat([support_points.detach(), shadow_pt]).to(f64)
+        q_all = query_points.detach().to(f64)
+        chunk = _chunk_rows(width, 2 * num_kp + 8, 0, max_gather_elements)
+        out = []
+        for start in range(0, num_q, chunk):
+            nbr = neighbours[start:start + chunk]
+            rel = (s_pad.index_select(0, nbr.reshape(-1)).view(-1, width, 3)
+                   - q_all[start:start + chunk, None, :]).reshape(-1, 3)
+            lhs = torch.cat([rel, (rel * rel).sum(dim=1, keepdim=True), rel.new_ones(rel.shape[0], 1)], dim=1)
+            dist = (lhs @ rhs).clamp_min_(0.0).sqrt_()
+            infl = dist.mul_(-1.0 / extent).add_(1.0).clamp_min_(0.0)
+            out.append(infl.to(support_points.dtype).view(nbr.shape[0], width, num_kp))
+        if not out:
+            return support_points.new_zeros(0, width, num_kp)
+        return out[0] if len(out) == 1 else torch.cat(out)
+
+
+def _legacy_max_pool(features, neighbours):
+    """``kpconv.max_pool`` as it was: the amax of the gathered (n, K, C) tensor."""
+    x_pad = torch.cat([features, features.new_zeros(1, features.shape[1])])
+    return x_pad[neighbours].amax(dim=1)
+
+
+def _legacy_sort(sq, local):
+    """``preprocess._sort_by_distance_then_index`` as it was: a lexsort and two gathers."""
+    import numpy as np
+
+    order = np.lexsort((local, sq), axis=1)
+    return np.take_along_axis(local, order, axis=1), np.isfinite(np.take_along_axis(sq, order, axis=1))
+
+
+@contextlib.contextmanager
+def _path(name: str):
+    """Run the code of training path ``name`` (:data:`PATHS`) inside the block."""
+    import diffpcr.data as data_module
+    import diffpcr.kpconv as kpconv
+    import diffpcr.preprocess as preprocess
+
+    swaps = []
+    if name == "before":
+        swaps = [(kpconv, "kernel_influence", _legacy_influence), (kpconv, "max_pool", _legacy_max_pool),
+                 (preprocess, "_sort_by_distance_then_index", _legacy_sort),
+                 (data_module, "used_upsample_levels", lambda cfg: None)]
+    saved = [(mod, attr, getattr(mod, attr)) for mod, attr, _ in swaps]
+    try:
+        for mod, attr, fn in swaps:
+            setattr(mod, attr, fn)
+        yield
+    finally:
+        for mod, attr, fn in saved:
+            setattr(mod, attr, fn)
+
+
+def _small_setup(data: Path, seed: int = 0):
+    """The small preset as a fresh ``nonrigid train`` run on ``data`` builds it: neighbour limits calibrated on the
+    unaugmented split in name order."""
+    from diffpcr.config import preset
+    from diffpcr.data import FourDMatchPairs
+    from diffpcr.preprocess import calibrate_neighbour_limits
+
+    cfg = preset("small")
+    cfg.train.seed = int(seed)
+    calib = FourDMatchPairs(data, cfg, augment=False, seed=cfg.train.seed)
+    cfg.backbone.neighbour_limits = calibrate_neighbour_limits(calib.clouds(), cfg.backbone)
+    return cfg
+
+
+def _training_split(folder: Path) -> tuple[Path, str]:
+    """The split folder a throughput measurement reads: DIR/train, else DIR/val, else DIR itself."""
+    for split in ("train", "val"):
+        if (folder / split).is_dir():
+            return folder / split, split
+    return folder, "flat"
+
+
+class _Runner:
+    """One training path's model, optimiser and dataset (every path starts from the same weights)."""
+
+    def __init__(self, name: str, cfg, root: Path) -> None:
+        from diffpcr.data import FourDMatchPairs
+        from diffpcr.train import build_training
+
+        self.name, self.cfg = name, cfg
+        self.dataset = FourDMatchPairs(root, cfg, augment=True, seed=cfg.train.seed,
+                                       cache_preprocessing=name.endswith("+cache"))
+        self.model, self.optimizer, _ = build_training(cfg, torch.device("cpu"))
+        self.model.train()
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.clip = float(cfg.train.grad_clip_norm or float("inf"))
+
+    def step(self, items: list, k: int, clock: Optional[_Clock]) -> dict:
+        """One step on ``items`` through ``FourDMatchPairs``, ``collate`` and ``train_step``; its sections."""
+        from diffpcr.data import collate
+        from diffpcr.train import _step_seed, train_step
+
+        tc = self.cfg.train
+        with _path(self.name), (_instrumented(self.model, self.optimizer, clock) if clock is not None
+                                else contextlib.nullcontext()):
+            t0 = time.perf_counter()
+            samples = [self.dataset[item] for item in items]
+            t1 = time.perf_counter()
+            batch = collate(samples, self.cfg.backbone)
+            t2 = time.perf_counter()
+            gen = torch.Generator().manual_seed(_step_seed(tc.seed, 0, k))
+            train_step(self.model, batch, self.optimizer, self.params, self.clip, gen, tc.skip_nonfinite_grad)
+            t3 = time.perf_counter()
+        row = {"total": t3 - t0, "level_points": [int(p.shape[0]) for p in batch.kp.points]}
+        if clock is None:
+            return row
+        sec = clock.take()
+        forward = sec.pop("forward", 0.0)
+        row.update({"load": t1 - t0, "grid_subsample": sec.get("grid_subsample", 0.0),
+                    "neighbours": sec.get("neighbours", 0.0)})
+        row["collate_other"] = (t2 - t1) - row["grid_subsample"] - row["neighbours"]
+        for name in ("backbone", "gt", "lepard", "denoiser", "losses"):
+            row[name] = sec.get(name, 0.0)
+        row["forward_other"] = forward - sum(row[n] for n in ("backbone", "gt", "lepard", "denoiser", "losses"))
+        row["optimizer"] = sec.get("optimizer", 0.0)
+        row["backward"] = (t3 - t2) - forward - row["optimizer"]
+        return row
+
+
+def measure_paths(data: Path, steps: int = 6, seed: int = 0, paths=PATHS, sections: bool = True,
+                  torch_profile: bool = False) -> dict:
+    """``steps`` training steps of the small preset on every path of ``paths``, interleaved: step k of each path
+    on the same two samples (epoch 1's augmentation of pairs 2k, 2k + 1), one torch thread, after one warm-up
+    step per path that is not counted. ``sections``: time the parts of each step (module docstring)."""
+    torch.set_num_threads(1)
+    cfg = _small_setup(data, seed)
+    runners = [_Runner(name, cfg, data) for name in paths]
+    batch_size = cfg.train.batch_size
+    count = min(int(steps) + 1, len(runners[0].dataset) // batch_size)
+    plan = [[(1, k * batch_size + i) for i in range(batch_size)] for k in range(count)]
+    for runner in runners:  # the cached path's steady state: its cache filled as by an earlier epoch
+        if runner.dataset.cache_preprocessing:
+            for items in plan:
+                for item in items:
+                    runner.dataset._topology(item[1], runner.dataset.load_pair(item[1], item[0]))
+    clock = _Clock() if sections else None
+    rows = {runner.name: [] for runner in runners}
+    for k, items in enumerate(plan):
+        for runner in runners:
+            rows[runner.name].append(runner.step(items, k, clock))
+    keys = (*SECTIONS, "total") if sections else ("total",)
+    out = {"paths": list(paths), "sections": list(keys[:-1]), "steps": max(0, count - 1), "warmup_steps": 1,
+           "batch_size": batch_size,
+           "neighbour_limits": list(cfg.backbone.neighbour_limits), "torch_threads": torch.get_num_threads(),
+           "per_path": {}}
+    for name, path_rows in rows.items():
+        timed = path_rows[1:] or path_rows
+        mean = {key: statistics.fmean(r[key] for r in timed) for key in keys}
+        entry = {"mean_s": mean, "steps_per_hour": 3600.0 / mean["total"], "rows": path_rows}
+        if sections:
+            entry["share"] = {key: mean[key] / mean["total"] for key in SECTIONS}
+        out["per_path"][name] = entry
+    base = out["per_path"].get("before")
+    if base is not None:
+        out["speedup_vs_before"] = {name: base["mean_s"]["total"] / entry["mean_s"]["total"]
+                                    for name, entry in out["per_path"].items()}
+    if torch_profile:
+        out["top_ops"] = {runner.name: _top_ops(runner, plan[0]) for runner in runners}
+    return out
+
+
+def _top_ops(runner: _Runner, items: list, rows: int = 12) -> list:
+    """torch.profiler's heaviest operators (self CPU time) of one step of ``runner`` on ``items``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        runner.step(items, 0, None)
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:rows]
+    return [{"op": e.key, "self_cpu_s": e.self_cpu_time_total / 1e6, "calls": e.count} for e in events]
+
+
+def _machine() -> dict:
+    import os
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cpu": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "load_average": list(load) if load else None, "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads()}
+
+
+def measure_loader(data: Path, steps: int = 6, rounds: int = 2, seed: int = 0) -> dict:
+    """Steps per hour of ``nonrigid train`` itself (small preset, one torch thread in the training process,
+    the preprocessing cache on) with 0 and 1 loader workers, from the ``seconds`` column of ``train_log.jsonl``
+    (the first step of each run left out), the two alternated ``rounds`` times."""
+    import tempfile
+
+    from diffpcr.config import preset
+    from diffpcr.train import TrainOptions, train
+
+    base = _small_setup(data, seed)
+    seconds = {0: [], 1: []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(int(rounds)):
+            for workers in (0, 1):
+                cfg = preset("small")
+                cfg.backbone.neighbour_limits = list(base.backbone.neighbour_limits)
+                cfg.train.cache_preprocessing = True
+                out = Path(tmp) / f"w{workers}_{r}"
+                train(cfg, TrainOptions(data=data, out=out, max_steps=int(steps) + 1, progress=False, threads=1,
+                                        workers=workers, val_steps=0))
+                rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+                seconds[workers] += [row["seconds"] for row in rows[1:]]
+    out = {f"workers_{w}": {"mean_step_s": statistics.fmean(v), "steps_per_hour": 3600.0 / statistics.fmean(v),
+                            "steps": len(v)} for w, v in seconds.items()}
+    out["note"] = ("the first epoch of a run: the cache fills as it goes, so these steps include the topology "
+                   "computation that later epochs skip")
+    return out
+
+
+def bench_train(config: dict, repeats: int, testdata: Path, quiet: bool, options: Optional[dict] = None) -> dict:
+    """Entry point ``nonrigid.benchmarks: train`` (``nonrigid bench --only train``; module docstring).
+
+    Returns {"steps_per_hour" (the default path), "steps_per_hour_cached", "steps_per_hour_before", "ratio"
+    (default / before), "ratio_cached", "steps", "data", "machine", "per_path"}.
+    """
+    options = dict(options or {})
+    folder = Path(options.get("data_4dmatch") or "DATA/s4dm_train_small")
+    split, name = _training_split(folder)
+    if not split.exists():
+        return {"skipped": f"no training data at {folder} (pass --data-4dmatch DIR)"}
+    steps = max(4, int(repeats) * 2)
+    result = measure_paths(split, steps=steps, sections=False)
+    per = result["per_path"]
+    out = {"steps_per_hour": per["after"]["steps_per_hour"],
+           "steps_per_hour_cached": per["after+cache"]["steps_per_hour"],
+           "steps_per_hour_before": per["before"]["steps_per_hour"],
+           "ratio": result["speedup_vs_before"]["after"],
+           "ratio_cached": result["speedup_vs_before"]["after+cache"],
+           "steps": result["steps"], "data": str(split), "split": name, "preset": "small",
+           "machine": _machine(), "per_path": {k: v["mean_s"] for k, v in per.items()},
+           "note": ("paths interleaved step by step in one process on the same samples; 'before' is the code "
+                    "before the throughput work, 'cached' the steady state of train.cache_preprocessing")}
+    if not quiet:
+        print(f"train: {out['steps_per_hour']:.0f} steps/h (before {out['steps_per_hour_before']:.0f}, ratio "
+              f"{out['ratio']:.2f}; with the preprocessing cache {out['steps_per_hour_cached']:.0f}, ratio "
+              f"{out['ratio_cached']:.2f}); small preset, {out['steps']} steps per path, {split}", flush=True)
+    return out
+
+
+bench_train.on_request = True
+
+
+def main(argv: Optional[list] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="what", required=True)
+    p = sub.add_parser("profile", help="the per-section breakdown of training steps on every path (JSON)")
+    p.add_argument("--data", default="DATA/s4dm_train_small", help="a 4DMatch-format folder (its train split)")
+    p.add_argument("--steps", type=int, default=6, help="timed steps per path (one more is a warm-up)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--loader", action="store_true", help="also time `nonrigid train` with 0 and 1 loader workers")
+    p.add_argument("--out", default=None, help="JSON to write (default: print only)")
+    args = parser.parse_args(argv)
+    split, name = _training_split(Path(args.data))
+    t0 = time.perf_counter()
+    load_before = _machine()["load_average"]
+    result = measure_paths(split, steps=args.steps, seed=args.seed, torch_profile=True)
+    if args.loader:
+        result["loader"] = measure_loader(split, steps=args.steps, seed=args.seed)
+    argv_text = " ".join(argv if argv is not None else sys.argv[1:])
+    result = {"command": f"python -m benchmarks.train {argv_text}",
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "data": str(split), "split": name,
+              "machine": {**_machine(), "load_average_at_start": load_before}, "wall_s": time.perf_counter() - t0,
+              **result}
+    print(f"{'section':>16}" + "".join(f"{n:>14}" for n in result["paths"]))
+    for section in (*SECTIONS, "total"):
+        print(f"{section:>16}" + "".join(f"{result['per_path'][n]['mean_s'][section]:13.3f}s"
+                                         for n in result["paths"]))
+    print(f"{'steps/hour':>16}" + "".join(f"{result['per_path'][n]['steps_per_hour']:14.0f}"
+                                          for n in result["paths"]))
+    if "loader" in result:
+        print("loader: " + ", ".join(f"{k} {v['steps_per_hour']:.0f} steps/h" for k, v in result["loader"].items()
+                                     if isinstance(v, dict)))
+    if args.out:
+        from nonrigid.fsutil import write_json
+
+        write_json(Path(args.out), result)
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
