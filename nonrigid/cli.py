@@ -427,6 +427,24 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"warning: {message}", file=file or sys.stderr)
 
 
+_FAST_EXIT_COMMANDS = ("run", "demo")
+
+
+def _exit_without_teardown(code: int) -> None:
+    """End a finished ``run`` / ``demo`` of the command line now: its files are written, closed and swapped into
+    ``--out``, and Python's teardown of torch, Open3D and VTK (1-1.7 s on the 2-core dev box, after report.json,
+    so beyond what its ``total`` can count) does nothing for them. Returns (and the process ends normally) under
+    a profiler, a debugger or coverage, which write their results at exit."""
+    if sys.getprofile() is not None or sys.gettrace() is not None or "coverage" in sys.modules:
+        return
+    import os
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    logging.shutdown()
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
     import time
 
@@ -447,7 +465,10 @@ def main(argv: list[str] | None = None) -> int:
     if not debug:
         warnings.showwarning = _show_warning
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        if argv is None and code == 0 and getattr(args, "command", None) in _FAST_EXIT_COMMANDS:
+            _exit_without_teardown(code)
+        return code
     except InputError as exc:
         if debug:  # the traceback too, but bad input keeps its exit code
             import traceback
