@@ -385,8 +385,11 @@ def cmd_warp(args) -> int:
     geometry = read_geometry(args.input)
     output = Path(args.output) if args.output else Path(args.out or "out/warp") / f"warped_{Path(args.input).name}"
     ensure_writable_dir(output.parent)
-    with torch.no_grad():
-        warped = deformation.warp(torch.as_tensor(geometry.points, device=args.device or "cpu"))
+    from .pipeline import warp_points
+    from .progress import enabled
+
+    with torch.no_grad(), enabled(not args.quiet):  # in chunks, with a progress bar, as run's interpolate stage
+        warped = warp_points(deformation, torch.as_tensor(geometry.points, device=args.device or "cpu"))
     if not bool(torch.isfinite(warped).all()):  # nothing non-finite is written
         raise InputError(path, f"warps {args.input} to NaN or infinite points")
     write_geometry(output, warped.cpu().numpy(), geometry.mesh)
