@@ -1,12 +1,20 @@
 """Weights-only copies of training checkpoints, the form the package ships (``diffpcr/weights/``).
 
-    python -m diffpcr.export RUN/best.pt diffpcr/weights/diffpcr_small.pt
+    python -m diffpcr.export RUN/best.pt diffpcr/weights/diffpcr_small.pt [--set sampler.init=backbone]
+    python -m diffpcr.export RUN/best.pt diffpcr/weights/diffpcr_small.pt --only-if-better --val-data DIR
 
 A training checkpoint (``train`` writes ``last.pt`` / ``best.pt``) also holds the optimiser and scheduler
 states and the RNG (about 3× the weights). The exported file keeps what inference needs: the config with the
 neighbour limits, the model state, and a ``provenance`` record (source file and its SHA-256, training step and
-epoch, the data folders and the last validation) so that a model card can be checked against the file. It
-loads with ``diffpcr.model.load_model`` and the ``diffpcr`` / ``oneshot`` matchers like any checkpoint.
+epoch, the data folders and the last validation, the run's cumulative CPU and wall hours) so that a model card
+can be checked against the file, and so that ``nonrigid train --init-weights FILE
+--resume-schedule-from-provenance`` can continue its schedule. It loads with ``diffpcr.model.load_model`` and
+the ``diffpcr`` / ``oneshot`` matchers like any checkpoint.
+
+``--only-if-better``: the file at OUT is replaced only when the candidate (with its ``--set`` inference options
+applied, i.e. as it would be shipped) scores a higher validation IR + NFMR than the file there, both measured
+now by ``diffpcr.train.validate`` on the same ``--val-data`` pairs, reverse steps, seed and eval settings (the
+defaults of ``nonrigid eval``); a missing OUT counts as beaten. The provenance then records both scores.
 """
 
 from __future__ import annotations
@@ -16,11 +24,13 @@ import sys
 from pathlib import Path
 from typing import Optional
 
+import torch
+
 from nonrigid.fsutil import file_sha256
 
 from .model import DiffPCR, load_checkpoint, save_checkpoint
 
-__all__ = ["sha256", "export_weights", "main"]
+__all__ = ["sha256", "export_weights", "export_if_better", "main"]
 
 _PROVENANCE_KEYS = ("epoch", "step", "data")
 
@@ -33,13 +43,15 @@ _INFERENCE_SECTIONS = ("sampler", "correspondence")
 """Config sections an export may change: they steer inference only, never the network (so the weights still fit)."""
 
 
-def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[list] = None) -> dict:
+def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[list] = None,
+                   comparison: Optional[dict] = None) -> dict:
     """Write the weights-only copy of ``checkpoint`` to ``out`` (atomically); returns its provenance record.
 
     Args:
         checkpoint: a file written by ``train``; out: the file to write.
         overrides: "section.key=value" strings for the inference-only sections (``sampler``, ``correspondence``),
             e.g. a correspondence threshold chosen on validation; recorded in the provenance.
+        comparison: the validation that decided the export (``export_if_better``), recorded in the provenance.
 
     Raises InputError (naming the file or option) when ``checkpoint`` is not a readable Diff-PCR checkpoint or an
     override touches another section.
@@ -69,10 +81,70 @@ def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[
         "last_val": state.get("last_val"),
         "best_score": state.get("best_score"),
         "skipped_steps": state.get("skipped"),
+        "cpu_hours": state.get("cpu_hours"),
+        "wall_hours": state.get("wall_hours"),
         "overrides": overrides,
+        **({"comparison": comparison} if comparison else {}),
     }
     save_checkpoint(out, model, provenance=provenance)
     return provenance
+
+
+def _as_shipped(checkpoint: str | Path, overrides: list) -> DiffPCR:
+    """The model of ``checkpoint`` with the inference ``overrides`` applied (eval mode, CPU)."""
+    from nonrigid.config import apply_overrides
+
+    from .config import from_dict, to_dict
+
+    ckpt = load_checkpoint(checkpoint, "cpu")
+    values = to_dict(ckpt.config)
+    apply_overrides(values, list(overrides or []))
+    model = DiffPCR(from_dict(values))
+    model.load_state_dict(ckpt.model_state, strict=True)
+    return model.eval()
+
+
+def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Path, overrides: Optional[list] = None,
+                     val_steps: int = 5, val_limit: Optional[int] = None, seed: int = 0) -> dict:
+    """Export ``checkpoint`` to ``out`` only when it validates better than the weights already at ``out``.
+
+    Both are scored now by ``diffpcr.train.validate`` (IR + NFMR, %) on the ``val`` split of ``val_data`` (or the
+    folder itself), ``val_steps`` reverse steps, ``seed``, the pipeline's default eval settings. Returns
+    {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "provenance" (when written)}.
+    """
+    from nonrigid.errors import InputError
+    from nonrigid.pipeline import EvalConfig
+
+    from .data import FourDMatchPairs, split_root
+    from .train import DistInfo, validate
+
+    for item in overrides or []:
+        if str(item).split(".", 1)[0] not in _INFERENCE_SECTIONS:
+            raise InputError("--set", f"{item!r}: an export may only change {', '.join(_INFERENCE_SECTIONS)}")
+    candidate = _as_shipped(checkpoint, overrides or [])
+    root = split_root(val_data, "val")
+    dataset = FourDMatchPairs(root, candidate.cfg, augment=False, seed=seed)
+    if len(dataset) == 0:
+        raise InputError(val_data, "no validation pairs")
+    one = DistInfo(0, 1, torch.device("cpu"), False)
+
+    def score(model: DiffPCR) -> dict:
+        with torch.no_grad():
+            metrics = validate(model, dataset, val_steps, seed, one, val_limit, EvalConfig())
+        return {**metrics, "score": metrics["IR"] + metrics["NFMR"]}
+
+    cand = score(candidate)
+    current = None
+    if Path(out).exists():
+        current = {**score(_as_shipped(out, [])), "sha256": sha256(out)}
+    result = {"written": current is None or cand["score"] > current["score"], "candidate": cand,
+              "current": current, "val_data": str(root)}
+    if result["written"]:
+        comparison = {"val_data": str(root), "val_steps": int(val_steps), "val_limit": val_limit, "seed": int(seed),
+                      "score": cand["score"], "replaced_score": None if current is None else current["score"],
+                      "replaced_sha256": None if current is None else current["sha256"]}
+        result["provenance"] = export_weights(checkpoint, out, overrides, comparison=comparison)
+    return result
 
 
 def main(argv: Optional[list] = None) -> int:
@@ -81,11 +153,31 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("out", help="the weights-only file to write")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="inference option to store with the weights, e.g. correspondence.threshold=0.1")
+    parser.add_argument("--only-if-better", action="store_true",
+                        help="replace OUT only when the checkpoint validates better than it (needs --val-data)")
+    parser.add_argument("--val-data", default=None, help="validation pairs of --only-if-better (DIR/val or DIR)")
+    parser.add_argument("--val-steps", type=int, default=5, help="reverse steps of that validation (default 5)")
+    parser.add_argument("--val-limit", type=int, default=None, help="at most this many validation pairs")
     args = parser.parse_args(argv)
     from nonrigid.errors import InputError
 
     try:
-        provenance = export_weights(args.checkpoint, args.out, args.overrides)
+        if args.only_if_better:
+            if not args.val_data:
+                raise InputError("--only-if-better", "needs --val-data: both files are validated on the same pairs")
+            result = export_if_better(args.checkpoint, args.out, args.val_data, args.overrides, args.val_steps,
+                                      args.val_limit)
+            cur = result["current"]
+            line = (f"candidate IR + NFMR {result['candidate']['score']:.1f} vs "
+                    + ("no file" if cur is None else f"{cur['score']:.1f} of {args.out}")
+                    + f" ({result['candidate']['pairs']} pairs of {result['val_data']})")
+            if not result["written"]:
+                print(f"kept {args.out}: {line}")
+                return 0
+            provenance = result["provenance"]
+            print(f"better: {line}")
+        else:
+            provenance = export_weights(args.checkpoint, args.out, args.overrides)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,7 +1,8 @@
 """``nonrigid train``: trains the Diff-PCR matcher on 4DMatch-format folders; one process or ``torchrun``.
 
     nonrigid train --config configs/diffpcr/small.yaml --data DIR [--val-data DIR] [--epochs N] [--max-steps N]
-                   [--resume CKPT] --out RUN_DIR [--set train.lr=0.001 ...]
+                   [--resume CKPT | --init-weights W [--resume-schedule-from-provenance]] --out RUN_DIR
+                   [--set train.lr=0.001 ...]
 
 - Data: the training split is DIR/train (DIR itself when it has no split folders), validation DIR/val (or the
   ``--val-data`` folder), as written by ``nonrigid synth`` (``diffpcr.data``).
@@ -12,6 +13,15 @@
   the small preset's choice), ExponentialLR(γ) stepped once per epoch, ``train.batch_size`` pairs per process and
   step; optional global-norm clipping (``train.grad_clip_norm``); a step whose gradient norm is not finite is
   skipped (``train.skip_nonfinite_grad``) and counted in the log.
+- Continuing elsewhere: ``--resume RUN/last.pt`` repeats the uninterrupted run exactly (optimizer, RNG and
+  position in the epoch included). Without the run folder, ``--init-weights W`` starts from any checkpoint or
+  exported weights (their network config and neighbour limits; the rest from ``--config``/``--set``, or from W
+  when no ``--config`` is given), with a fresh optimizer; ``--resume-schedule-from-provenance`` also takes the
+  step and epoch W records (``provenance`` of an export, or a checkpoint's own) and continues the learning-rate
+  schedule, the epoch numbering (hence the augmentation draws) and the cumulative hours from there.
+- Compute: every checkpoint's ``train_state`` and every ``val_log.jsonl`` row carry the run's cumulative
+  ``cpu_hours`` (this process, its live loader workers through psutil when installed and reaped ones, summed
+  over ranks) and ``wall_hours``, carried over by ``--resume`` and ``--resume-schedule-from-provenance``.
 - Randomness: the model is initialised from ``train.seed``; the epoch order is DistributedSampler(seed, epoch); each
   sample's augmentation is a function of (seed, epoch, index); t and ε of step k are drawn from a generator seeded
   by (seed, rank, k). A resumed run therefore repeats exactly what the uninterrupted run would have done.
@@ -54,8 +64,8 @@ from .model import DiffPCR, load_checkpoint, match_pair, needs_find_unused_param
 from .preprocess import calibrate_neighbour_limits
 
 __all__ = ["TrainOptions", "TrainState", "DistInfo", "init_distributed", "build_optimizer", "build_scheduler",
-           "build_training", "resume_training", "train_step", "matcher_metrics", "validate", "train", "register_cli",
-           "main"]
+           "build_training", "resume_training", "start_from_weights", "train_step", "matcher_metrics", "validate",
+           "train", "register_cli", "main"]
 
 
 @dataclass
@@ -67,6 +77,9 @@ class TrainOptions:
             when it exists, else no validation).
         out: run folder; epochs: overrides ``train.epochs``; max_steps: stop after this many steps in total.
         resume: a ``last.pt``/``best.pt`` to continue from (the config then comes from the checkpoint).
+        init_weights: start a new run from these weights (a checkpoint or an export) instead of ``train.seed``'s
+            initialisation; resume_schedule: also continue step, epoch, learning-rate schedule and hours from
+            the step/epoch they record (module docstring).
         device: "cpu" or "cuda"; val_steps: reverse steps of the validation sampler (few, to keep it cheap);
         val_limit: at most this many validation pairs (None = all); workers: DataLoader processes;
         save_every: also write ``last.pt`` every this many steps (0 = per epoch and at the end);
@@ -91,6 +104,8 @@ class TrainOptions:
     progress: bool = True
     eval: Optional[EvalConfig] = None
     threads: Optional[int] = None
+    init_weights: Optional[Path] = None
+    resume_schedule: bool = False
 
 
 @dataclass
@@ -243,7 +258,8 @@ class TrainState:
             the current epoch done (a run resumed mid-epoch continues after them); skipped: steps skipped for a
             non-finite gradient; best_score: highest validation IR + NFMR so far (None before any validation);
             last_val: ``{step, score}`` of the latest validation, or None; world: processes of the run that
-            wrote it (recorded, never restored).
+            wrote it (recorded, never restored); cpu_hours, wall_hours: cumulative compute of the run and of
+            the runs it continues (module docstring).
     """
 
     epoch: int = 0
@@ -253,6 +269,8 @@ class TrainState:
     best_score: Optional[float] = None
     last_val: Optional[dict] = None
     world: int = 1
+    cpu_hours: float = 0.0
+    wall_hours: float = 0.0
 
     def to_dict(self) -> dict:
         """The fields as a plain dict, in declaration order (a checkpoint's ``train_state``)."""
@@ -270,19 +288,110 @@ class TrainState:
 
 
 def _run_config(cfg: Optional[DiffPCRConfig], opts: TrainOptions):
-    """The run's config and the checkpoint it resumes from (None for a fresh run): a resumed run takes the
-    checkpoint's config; ``opts.epochs`` overrides ``train.epochs``. InputError for bad --epochs/--max-steps."""
-    ckpt = None
+    """(config, checkpoint it resumes from or None, weights it starts from or None): a resumed run takes the
+    checkpoint's config; a run from ``--init-weights`` takes the weights' network sections and neighbour limits
+    (``cfg`` None: their whole config); ``opts.epochs`` overrides ``train.epochs``. InputError for bad
+    --epochs/--max-steps or weights whose network differs from ``cfg``."""
+    from .model import architecture_differences
+
+    ckpt = init = None
+    if opts.resume is not None and opts.init_weights is not None:
+        raise InputError("--init-weights", "give --resume (a run folder's checkpoint) or --init-weights, not both")
+    if opts.resume_schedule and opts.init_weights is None:
+        raise InputError("--resume-schedule-from-provenance", "needs --init-weights")
     if opts.resume is not None:
         ckpt = load_checkpoint(opts.resume, "cpu")
         cfg = ckpt.config
+    if opts.init_weights is not None:
+        init = load_checkpoint(opts.init_weights, "cpu")
+        if cfg is None:
+            cfg = init.config
+        else:
+            differences = architecture_differences(cfg, init.config)
+            if differences:
+                raise InputError("--init-weights", f"{opts.init_weights} is another network: {'; '.join(differences)}")
+            cfg.backbone.neighbour_limits = init.config.backbone.neighbour_limits
     if opts.epochs is not None:
         if int(opts.epochs) < 1:
             raise InputError("--epochs", f"must be >= 1, got {opts.epochs}")
         cfg.train.epochs = int(opts.epochs)
     if opts.max_steps is not None and int(opts.max_steps) < 0:
         raise InputError("--max-steps", f"must be >= 0, got {opts.max_steps}")
-    return cfg, ckpt
+    return cfg, ckpt, init
+
+
+def _provenance_position(init) -> dict:
+    """{step, epoch, cpu_hours, wall_hours} recorded by weights: an export's ``provenance`` or a checkpoint's own
+    position. InputError when they record no step and epoch."""
+    payload = init.payload
+    prov = payload.get("provenance") or {}
+    state = payload.get("train_state") or {}
+    step = prov.get("step", payload.get("step"))
+    epoch = prov.get("epoch", payload.get("epoch"))
+    if step is None or epoch is None:
+        raise InputError("--resume-schedule-from-provenance", f"{init.path} records no training step and epoch")
+    hours = {key: float(prov.get(key, state.get(key)) or 0.0) for key in ("cpu_hours", "wall_hours")}
+    return {"step": int(step), "epoch": int(epoch), **hours}
+
+
+def start_from_weights(init, model: DiffPCR, scheduler, world: int, resume_schedule: bool) -> TrainState:
+    """Load ``init``'s weights into ``model``; with ``resume_schedule`` return the state at the step and epoch
+    it records, the scheduler stepped as many epochs (the learning rate the uninterrupted schedule would have),
+    else a fresh state. The optimizer stays fresh (exported weights hold none)."""
+    import warnings
+
+    model.load_state_dict(init.model_state)
+    state = TrainState(world=world)
+    if not resume_schedule:
+        return state
+    position = _provenance_position(init)
+    state.step, state.epoch = position["step"], position["epoch"]
+    state.cpu_hours, state.wall_hours = position["cpu_hours"], position["wall_hours"]
+    with warnings.catch_warnings():  # "lr_scheduler.step() before optimizer.step()": intended here
+        warnings.simplefilter("ignore", UserWarning)
+        for _ in range(state.epoch):
+            scheduler.step()
+    return state
+
+
+def _process_cpu_seconds() -> float:
+    """CPU seconds of this process, its reaped children and (with psutil) its live children: the loader
+    workers."""
+    import resource
+
+    total = time.process_time() + sum(getattr(resource.getrusage(resource.RUSAGE_CHILDREN), f)
+                                      for f in ("ru_utime", "ru_stime"))
+    try:
+        import psutil
+    except ImportError:
+        return total
+    try:
+        for child in psutil.Process().children(recursive=True):
+            times = child.cpu_times()
+            total += times.user + times.system
+    except psutil.Error:
+        pass
+    return total
+
+
+class _Hours:
+    """The run's cumulative CPU and wall hours: those its state held when this process started plus this
+    process's (CPU summed over the ranks)."""
+
+    def __init__(self, state: TrainState) -> None:
+        self.base_cpu, self.base_wall = float(state.cpu_hours), float(state.wall_hours)
+        self.cpu0, self.wall0 = _process_cpu_seconds(), time.perf_counter()
+
+    def update(self, state: TrainState, dist_info: DistInfo) -> None:
+        cpu = torch.tensor([(_process_cpu_seconds() - self.cpu0) / 3600.0], dtype=torch.float64)
+        if dist_info.distributed:
+            import torch.distributed as dist
+
+            reduced = cpu.to(dist_info.device)
+            dist.all_reduce(reduced)
+            cpu = reduced.cpu()
+        state.cpu_hours = self.base_cpu + float(cpu[0])
+        state.wall_hours = self.base_wall + (time.perf_counter() - self.wall0) / 3600.0
 
 
 def _eval_settings(opts: TrainOptions, ckpt) -> EvalConfig:
@@ -426,11 +535,13 @@ class _Run:
     eval_cfg: EvalConfig
     items: "_EpochItems"
     loader: object
+    hours: _Hours
 
 
 def _save(run: _Run, name: str) -> None:
     """Rank 0: write checkpoint ``name`` (model, optimizer, scheduler, train state, RNG states, data folders,
-    validation's eval settings)."""
+    validation's eval settings), with the cumulative hours brought up to date (on every rank)."""
+    run.hours.update(run.state, run.dist_info)
     if not run.dist_info.main:
         return
     save_checkpoint(run.out / name, run.model, optimizer=run.optimizer.state_dict(),
@@ -448,8 +559,11 @@ def _validate_and_keep_best(run: _Run) -> None:
                        run.opts.val_limit, run.eval_cfg)
     score = metrics["IR"] + metrics["NFMR"]
     state.last_val = {"step": state.step, "score": score}
+    run.hours.update(state, run.dist_info)
     if run.dist_info.main:
-        _append_jsonl(run.out / "val_log.jsonl", {"step": state.step, "epoch": state.epoch, **metrics, "score": score})
+        _append_jsonl(run.out / "val_log.jsonl", {"step": state.step, "epoch": state.epoch, **metrics, "score": score,
+                                                  "cpu_hours": state.cpu_hours, "wall_hours": state.wall_hours,
+                                                  "device": run.dist_info.device.type, "world": run.dist_info.world})
     if state.best_score is None or score > state.best_score:
         state.best_score = score
         _save(run, "best.pt")
@@ -532,7 +646,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
             raise InputError("--threads", f"must be >= 1, got {opts.threads}")
         torch.set_num_threads(int(opts.threads))
     out = Path(opts.out)
-    cfg, ckpt = _run_config(cfg, opts)
+    cfg, ckpt, init = _run_config(cfg, opts)
     eval_cfg = _eval_settings(opts, ckpt)
     tc = cfg.train
 
@@ -547,10 +661,15 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         _calibrate_limits(cfg, train_root, dist_info)
 
     model, optimizer, scheduler = build_training(cfg, dist_info.device)
-    if ckpt is None:
-        state = TrainState(world=dist_info.world)
-    else:
+    if ckpt is not None:
         state = resume_training(ckpt, model, optimizer, scheduler, dist_info.world)
+    elif init is not None:
+        state = start_from_weights(init, model, scheduler, dist_info.world, opts.resume_schedule)
+        if opts.resume_schedule and state.epoch >= tc.epochs:
+            raise InputError("--epochs", f"{opts.init_weights} is at epoch {state.epoch}: give --epochs above it "
+                                         "(the total, counted from the first run)")
+    else:
+        state = TrainState(world=dist_info.world)
     if dist_info.main:
         _prepare_out(out, cfg, eval_cfg, state.step)
     net = _wrap_distributed(model, cfg, dist_info)
@@ -561,6 +680,14 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     max_steps = opts.max_steps if opts.max_steps is not None else tc.epochs * batches_per_epoch
     data_record = {"data": str(opts.data), "val_data": None if opts.val_data is None else str(opts.val_data),
                    "train_split": str(train_root), "val_split": None if val_root is None else str(val_root)}
+    if init is not None:  # the lineage: which weights this run continues, and from where
+        from nonrigid.fsutil import file_sha256
+
+        data_record["init_weights"] = {"path": str(opts.init_weights), "sha256": file_sha256(opts.init_weights),
+                                       "schedule_resumed": bool(opts.resume_schedule), "step": state.step,
+                                       "epoch": state.epoch}
+    elif ckpt is not None and (ckpt.payload.get("data") or {}).get("init_weights"):
+        data_record["init_weights"] = ckpt.payload["data"]["init_weights"]
     collate_fn = Collate(cfg.backbone)
     model.train()
     log = _StepLog(out / "train_log.jsonl", dist_info,
@@ -568,7 +695,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     items = _EpochItems()
     loader = _make_loader(train_set, items, tc.batch_size, collate_fn, opts.workers)
     run = _Run(cfg, opts, dist_info, out, model, net, optimizer, scheduler, state, train_set, val_set, data_record,
-               sampler, max_steps, log, eval_cfg, items, loader)
+               sampler, max_steps, log, eval_cfg, items, loader, _Hours(state))
     while state.epoch < tc.epochs and state.step < max_steps:
         if _train_epoch(run):
             break
@@ -583,7 +710,8 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     _save(run, "last.pt")
     _finish_distributed(dist_info)
     return {"step": state.step, "epoch": state.epoch, "skipped": state.skipped, "best_score": state.best_score,
-            "last_val": state.last_val, "out": str(out), "neighbour_limits": list(cfg.backbone.neighbour_limits)}
+            "last_val": state.last_val, "out": str(out), "neighbour_limits": list(cfg.backbone.neighbour_limits),
+            "cpu_hours": state.cpu_hours, "wall_hours": state.wall_hours}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -591,10 +719,14 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
 
 
 def _resolve_config(args) -> tuple[DiffPCRConfig, EvalConfig]:
-    """The model config and validation's eval settings (its ``eval`` section) of ``--config``/``--preset``/``--set``."""
+    """The model config and validation's eval settings (its ``eval`` section) of ``--config``/``--preset``/``--set``
+    (with ``--init-weights`` and neither ``--config`` nor ``--preset``: the weights' config, ``--set`` on top)."""
     from nonrigid.config import apply_overrides, build_dataclass, load_yaml
 
-    values = load_yaml(args.config) if args.config else {}
+    if args.init_weights and not args.config and args.preset is None:
+        values = to_dict(load_checkpoint(args.init_weights, "cpu").config)
+    else:
+        values = load_yaml(args.config) if args.config else {}
     if args.preset is not None:
         if args.config and values.get("preset", args.preset) != args.preset:
             raise InputError("--preset", f"{args.config} is preset {values.get('preset')!r}, not {args.preset!r}")
@@ -611,6 +743,8 @@ def _resolve_config(args) -> tuple[DiffPCRConfig, EvalConfig]:
 def _handler(args) -> int:
     if args.resume is not None and (args.config or args.overrides or args.preset):
         raise InputError("--resume", "a resumed run takes its config from the checkpoint; drop --config/--set/--preset")
+    if args.resume is not None and args.init_weights is not None:
+        raise InputError("--init-weights", "give --resume (a run folder's checkpoint) or --init-weights, not both")
     if args.data is None and args.resume is None:
         raise InputError("--data", "give the training data folder (DIR/train, or a folder of .npz pairs)")
     cfg, eval_cfg = _resolve_config(args) if args.resume is None else (None, None)
@@ -627,6 +761,8 @@ def _handler(args) -> int:
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
         save_every=args.save_every, progress=not args.quiet, eval=eval_cfg, threads=args.threads,
+        init_weights=Path(args.init_weights) if args.init_weights else None,
+        resume_schedule=bool(args.resume_schedule_from_provenance),
     )
     if opts.val_steps < 0:
         raise InputError("--val-steps", f"must be >= 0, got {opts.val_steps}")
@@ -651,6 +787,10 @@ def register_cli(subparsers, parents: list) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
     p.add_argument("--resume", default=None, help="continue from a checkpoint (last.pt)")
+    p.add_argument("--init-weights", default=None,
+                   help="start from these weights (a checkpoint or an export, e.g. diffpcr/weights/diffpcr_small.pt)")
+    p.add_argument("--resume-schedule-from-provenance", action="store_true",
+                   help="with --init-weights: continue step, epoch, LR schedule and hours from the weights' record")
     p.add_argument("--val-steps", type=int, default=5, help="reverse steps of the validation sampler (default 5)")
     p.add_argument("--val-limit", type=int, default=None, help="validate on at most this many pairs")
     p.add_argument("--workers", type=int, default=0,

@@ -1,0 +1,128 @@
+"""Long training over many runs: continuing from exported weights with the schedule resumed, cumulative hours in
+the state, checkpoints and logs, the export that replaces weights only when validation improves, and the curve."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from diffpcr.export import export_if_better, export_weights, main as export_main, sha256
+from diffpcr.model import load_checkpoint
+from diffpcr.train import TrainOptions, train
+from nonrigid.errors import InputError
+from tests.helpers import pair_folder, tiny_config
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("long")
+    pair_folder(root / "train", count=3, n=400)  # two batches per epoch
+    pair_folder(root / "val", count=1, n=400, seed=10)
+    return root
+
+
+def rows(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def first_run(data, tmp_path_factory):
+    """Two epochs (4 steps) of a tiny run, exported: the 'shipped weights' of these tests."""
+    out = tmp_path_factory.mktemp("first")
+    cfg = tiny_config(train={"epochs": 2, "lr_decay": 0.5})
+    train(cfg, TrainOptions(data=data, out=out, val_steps=1, progress=False))
+    export_weights(out / "last.pt", out / "weights.pt")
+    return out
+
+
+def test_checkpoints_logs_and_exports_carry_cumulative_hours(first_run):
+    state = load_checkpoint(first_run / "last.pt").payload["train_state"]
+    assert state["cpu_hours"] > 0 and state["wall_hours"] > 0
+    val = rows(first_run / "val_log.jsonl")
+    assert [r["step"] for r in val] == [2, 4]
+    assert 0 < val[0]["cpu_hours"] <= val[1]["cpu_hours"] <= state["cpu_hours"] + 1e-12
+    assert val[0]["device"] == "cpu" and val[0]["world"] == 1
+    prov = load_checkpoint(first_run / "weights.pt").payload["provenance"]
+    assert prov["step"] == 4 and prov["epoch"] == 2 and prov["cpu_hours"] == state["cpu_hours"]
+
+
+def test_resume_keeps_counting_hours(data, first_run, tmp_path):
+    before = load_checkpoint(first_run / "last.pt").payload["train_state"]["cpu_hours"]
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(first_run, run)
+    train(None, TrainOptions(data=data, out=run, resume=run / "last.pt", epochs=3, val_steps=1, progress=False))
+    after = load_checkpoint(run / "last.pt").payload["train_state"]["cpu_hours"]
+    assert after > before
+
+
+def test_init_weights_with_the_schedule_resumed_continues_step_epoch_and_learning_rate(data, first_run, tmp_path):
+    out = tmp_path / "continued"
+    summary = train(tiny_config(train={"epochs": 3, "lr_decay": 0.5}),
+                    TrainOptions(data=data, out=out, val_steps=1, progress=False,
+                                 init_weights=first_run / "weights.pt", resume_schedule=True))
+    assert summary["step"] == 6 and summary["epoch"] == 3
+    log = rows(out / "train_log.jsonl")
+    assert [r["step"] for r in log] == [5, 6] and all(r["epoch"] == 2 for r in log)
+    lr0 = tiny_config().train.lr
+    assert all(math.isclose(r["lr"], lr0 * 0.5 ** 2, rel_tol=1e-12) for r in log)  # epoch 2 of the schedule
+    ckpt = load_checkpoint(out / "last.pt")
+    prov_hours = load_checkpoint(first_run / "weights.pt").payload["provenance"]["cpu_hours"]
+    assert ckpt.payload["train_state"]["cpu_hours"] > prov_hours  # the lineage's hours keep counting
+    lineage = ckpt.payload["data"]["init_weights"]
+    assert lineage["schedule_resumed"] and lineage["step"] == 4 and lineage["sha256"] == sha256(first_run / "weights.pt")
+
+
+def test_init_weights_loads_the_weights_and_a_plain_start_restarts_the_schedule(data, first_run, tmp_path):
+    out = tmp_path / "finetune"
+    train(tiny_config(train={"epochs": 1}), TrainOptions(data=data, out=out, max_steps=0, val_steps=1,
+                                                         progress=False, init_weights=first_run / "weights.pt"))
+    start = load_checkpoint(out / "last.pt")
+    shipped = load_checkpoint(first_run / "weights.pt")
+    assert start.payload["step"] == 0
+    for key, value in shipped.model_state.items():
+        assert torch.equal(value, start.model_state[key]), key
+
+
+def test_init_weights_refuses_bad_combinations(data, first_run, tmp_path):
+    with pytest.raises(InputError, match="--epochs"):  # already at epoch 2 of 2
+        train(tiny_config(train={"epochs": 2}), TrainOptions(data=data, out=tmp_path / "a", progress=False,
+                                                             init_weights=first_run / "weights.pt",
+                                                             resume_schedule=True))
+    with pytest.raises(InputError, match="another network"):
+        train(tiny_config(denoiser={"n_layers": 3}),
+              TrainOptions(data=data, out=tmp_path / "b", progress=False, init_weights=first_run / "weights.pt"))
+    with pytest.raises(InputError, match="needs --init-weights"):
+        train(tiny_config(), TrainOptions(data=data, out=tmp_path / "c", progress=False, resume_schedule=True))
+
+
+def test_export_only_if_better(data, first_run, tmp_path, capsys):
+    out = tmp_path / "shipped.pt"
+    result = export_if_better(first_run / "last.pt", out, data, val_steps=1)
+    assert result["written"] and result["current"] is None and out.is_file()
+    assert load_checkpoint(out).payload["provenance"]["comparison"]["replaced_sha256"] is None
+    digest = sha256(out)
+    again = export_if_better(first_run / "last.pt", out, data, val_steps=1)  # equal, not better: kept
+    assert not again["written"] and again["current"]["score"] == again["candidate"]["score"]
+    assert sha256(out) == digest
+    assert export_main([str(first_run / "last.pt"), str(out), "--only-if-better", "--val-data", str(data),
+                        "--val-steps", "1"]) == 0
+    assert "kept" in capsys.readouterr().out and sha256(out) == digest
+    assert export_main([str(first_run / "last.pt"), str(out), "--only-if-better"]) == 2  # no --val-data
+
+
+def test_training_curve_appends_each_row_once_and_plots(first_run, tmp_path):
+    from benchmarks.training_curve import main as curve_main
+
+    curve, png = tmp_path / "curve.json", tmp_path / "curve.png"
+    args = [str(first_run), "--json", str(curve), "--png", str(png), "--start-from", str(first_run / "weights.pt")]
+    assert curve_main(args) == 0
+    assert curve_main(args) == 0  # nothing new the second time
+    points = json.loads(curve.read_text())["points"]
+    assert [p["step"] for p in points] == [4, 2, 4]  # the start point (the weights' record), then the run's rows
+    assert points[0]["hours_recorded"] and points[1]["cpu_hours"] > 0
+    assert png.stat().st_size > 1000
