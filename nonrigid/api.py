@@ -33,7 +33,8 @@ _INPUT_KINDS = ("a file path, an (N, 3) array (numpy, torch or a list of rows), 
 
 
 def register(source: Any, target: Any = None, *, matcher: Optional[str] = None, pruner: Optional[str] = None,
-             backend: Optional[str] = None, seed: Optional[int] = None, device: Optional[str] = None,
+             backend: Optional[str] = None, refine: Optional[str] = None, seed: Optional[int] = None,
+             device: Optional[str] = None,
              landmarks: Any = None, config: Any = None, gt: Optional[str] = None, units: Optional[str] = None,
              **options: Any) -> "Registration":
     """Register ``source`` onto ``target`` non-rigidly; the Python form of ``nonrigid run``.
@@ -44,10 +45,14 @@ def register(source: Any, target: Any = None, *, matcher: Optional[str] = None, 
             warped source is a mesh with the same vertex order) or ``trimesh.PointCloud``, or an Open3D
             ``PointCloud`` / ``TriangleMesh`` (open3d is imported only when one is passed). A 4DMatch ``.npz``
             pair is passed alone, ``register("pair.npz")``, and seeded as ``run --pair`` seeds it.
-        matcher, pruner, backend: plugin names, as ``--matcher`` / ``--pruner`` / ``--backend``; None keeps the
-            config's (by default ``diffpcr`` with its shipped weights, ``consistency``, ``ndp``).
+        matcher, pruner, backend, refine: plugin names, as ``--matcher`` / ``--pruner`` / ``--backend`` /
+            ``--refine``; None keeps the config's (by default ``diffpcr`` with its shipped weights, ``consistency``,
+            ``ndp``, and ``auto``: the ``arap`` surface refinement for a mesh source, none for a cloud).
         seed: random seed (None: the config's, 0 by default). device: ``"cpu"`` or ``"cuda"`` (None: cpu).
-        landmarks: user landmarks; not supported by the pipeline yet (raises NotImplementedError when given).
+        landmarks: user landmarks (nonrigid/landmarks.py): a path to a .txt/.csv/.npy/.json file as ``run
+            --landmarks``, or an array, (K, 2) int source/target point indices or (K, 4) ``[src_idx, x, y, z]`` with
+            the target position in the target's coordinates. Indices are 0-based in the order the inputs' points
+            are read. Not for a 4DMatch .npz pair.
         config: a YAML file path or a nested dict, merged over the defaults as ``--config`` is.
         gt: ground truth for two inputs, as ``--set io.gt=...``: ``"index"`` (point i of the source is point i
             of the target; equal counts needed; metrics are computed), ``"none"``, or None = ``"auto"``
@@ -66,16 +71,17 @@ def register(source: Any, target: Any = None, *, matcher: Optional[str] = None, 
         InputError: a bad input (naming ``source`` / ``target`` or the file, and the problem), or a bad option
             (the message ``--set`` gives for it).
         NumericalError: a stage produced non-finite values.
-        NotImplementedError: ``landmarks`` was given.
     """
     from .config import build_dataclass
     from .pipeline import IOConfig, Pipeline, pair_run_seed, resolve_config
 
-    if landmarks is not None:
-        raise NotImplementedError("register(landmarks=...): the pipeline does not take user landmarks yet; "
-                                  "pass landmarks=None")
+    from .landmarks import attach_landmarks, landmark_rows
+
+    if landmarks is not None and not isinstance(landmarks, (str, os.PathLike)):
+        landmark_rows(landmarks)  # a bad array fails before any work
     resolved = resolve_config(*_config_source(config), _overrides(gt, units, options), matcher=matcher,
-                              backend=backend, pruner=pruner, seed=seed, device=device, base=_config_base(config))
+                              backend=backend, pruner=pruner, refine=refine, seed=seed, device=device,
+                              base=_config_base(config))
     src_path, tgt_path = _path_or_none(source), _path_or_none(target)
     derivation = {"rule": "seed", "seed": resolved["seed"]}
     if target is None:
@@ -94,6 +100,7 @@ def register(source: Any, target: Any = None, *, matcher: Optional[str] = None, 
         else:  # in-memory input is checked before the matcher (and its weights) loads
             loaded = _pair_from_inputs(source, target, build_dataclass(IOConfig, resolved["io"], "io").gt)
             pipeline = Pipeline(resolved)
+    loaded = attach_landmarks(loaded, landmarks)
     run_seed = pair_run_seed(loaded.name, resolved["seed"]) if target is None else resolved["seed"]
     result = pipeline.run(loaded, seed=run_seed)
     return Registration(result, resolved, derivation)

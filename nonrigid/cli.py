@@ -37,7 +37,7 @@ def _common(*groups: str) -> argparse.ArgumentParser:
     - ``output``: ``--out``, ``--quiet``, ``--debug`` (every command);
     - ``config``: ``--config``, ``--set`` (commands that resolve a config);
     - ``seed``: ``--seed``; ``device``: ``--device``;
-    - ``plugins``: ``--matcher``, ``--pruner``, ``--backend`` (commands that build a pipeline).
+    - ``plugins``: ``--matcher``, ``--pruner``, ``--backend``, ``--refine`` (commands that build a pipeline).
     """
     unknown = set(groups) - set(_PIPELINE_OPTIONS)
     if unknown:
@@ -56,6 +56,9 @@ def _common(*groups: str) -> argparse.ArgumentParser:
         parent.add_argument("--pruner", default=None,
                             help="correspondence pruner run between match and deform (consistency, none)")
         parent.add_argument("--backend", default=None, help="back-end plugin (ndp, rigid, identity, idw)")
+        parent.add_argument("--refine", default=None,
+                            help="refinement after the back-end (auto: arap for a mesh source, none for a cloud; "
+                                 "arap, none)")
     if "seed" in groups:
         parent.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     if "device" in groups:
@@ -80,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units", default=None, choices=["auto", "m", "cm", "mm"],
                    help="units of --source/--target (default auto: metres unless the size says cm or mm; "
                         "outputs stay in these units, metrics are in metres; a --pair .npz is metres)")
+    p.add_argument("--landmarks", default=None, metavar="FILE",
+                   help="user landmarks: rows 'source index, target index' or 'source index, x, y, z' "
+                        "(.txt .csv .npy .json; format in the README); used by the back-end and the refinement")
     p.add_argument("--no-preview", action="store_true", help="skip preview.png")
     p.set_defaults(func=cmd_run)
 
@@ -177,7 +183,8 @@ def _config(args, base: dict | None = None) -> dict:
     from .pipeline import resolve_config
 
     return resolve_config(args.config, args.overrides, matcher=args.matcher, backend=args.backend,
-                          pruner=getattr(args, "pruner", None), seed=args.seed, device=args.device, base=base)
+                          pruner=getattr(args, "pruner", None), refine=getattr(args, "refine", None), seed=args.seed,
+                          device=args.device, base=base)
 
 
 def _print(args, text: str) -> None:
@@ -224,6 +231,10 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
         before = {"startup": clock["startup"], "setup": time.perf_counter() - clock["main"]}
         t0 = time.perf_counter()
         loaded = pipeline.load(source, target, pair)
+        if args.__dict__.get("landmarks") is not None:
+            from .landmarks import attach_landmarks
+
+            loaded = attach_landmarks(loaded, args.landmarks, "--landmarks")
         before["load"] = time.perf_counter() - t0
         if pair is not None:  # as eval seeds it
             seed = pair_run_seed(loaded.name, config["seed"])

@@ -25,7 +25,7 @@ from typing import Optional
 import torch
 
 from .errors import InputError
-from .types import Deformation, PointCloudPair
+from .types import Deformation, Landmarks, PointCloudPair
 
 __all__ = ["NormalizeConfig", "UNIT_SCALES", "largest_side", "resolve_units", "scale_pair", "move_target",
            "FramedDeformation"]
@@ -98,10 +98,13 @@ def scale_pair(pair: PointCloudPair, scale: float) -> PointCloudPair:
     def mul(x):
         return None if x is None else x * scale
 
+    landmarks = pair.landmarks
+    if landmarks is not None:
+        landmarks = Landmarks(landmarks.src_idx, landmarks.tgt_points * scale, landmarks.tgt_idx, landmarks.source)
     return PointCloudPair(src=pair.src * scale, tgt=pair.tgt * scale, name=pair.name, src_mesh=pair.src_mesh,
                           tgt_mesh=pair.tgt_mesh, gt_s2t_flow=mul(pair.gt_s2t_flow), gt_rot=pair.gt_rot,
                           gt_trans=mul(pair.gt_trans), gt_correspondences=pair.gt_correspondences,
-                          metric_index=pair.metric_index, meta=dict(pair.meta))
+                          metric_index=pair.metric_index, meta=dict(pair.meta), landmarks=landmarks)
 
 
 def move_target(pair: PointCloudPair, rot: torch.Tensor, trans: torch.Tensor) -> PointCloudPair:
@@ -114,10 +117,14 @@ def move_target(pair: PointCloudPair, rot: torch.Tensor, trans: torch.Tensor) ->
     if pair.gt_s2t_flow is not None:
         r0, t0 = pair.gt_rigid()
         gt_rot, gt_trans = rot.T @ r0, (t0 - trans) @ rot
+    landmarks = pair.landmarks
+    if landmarks is not None:  # target positions follow the target
+        moved = (landmarks.tgt_points - trans.to(landmarks.tgt_points)) @ rot.to(landmarks.tgt_points)
+        landmarks = Landmarks(landmarks.src_idx, moved, landmarks.tgt_idx, landmarks.source)
     return PointCloudPair(src=pair.src, tgt=tgt, name=pair.name, src_mesh=pair.src_mesh, tgt_mesh=pair.tgt_mesh,
                           gt_s2t_flow=pair.gt_s2t_flow, gt_rot=gt_rot, gt_trans=gt_trans,
                           gt_correspondences=pair.gt_correspondences, metric_index=pair.metric_index,
-                          meta=dict(pair.meta))
+                          meta=dict(pair.meta), landmarks=landmarks)
 
 
 class FramedDeformation(Deformation):

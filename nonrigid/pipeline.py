@@ -38,7 +38,7 @@ from .devices import synchronize
 from .errors import InputError, NumericalError, collect_warnings
 from .fsutil import write_json
 from .io import load_4dmatch_npz, load_pair, pair_seed
-from .registry import build_backend, build_matcher, build_pruner
+from .registry import build_backend, build_matcher, build_pruner, build_refiner
 from .types import Correspondences, PointCloudPair, RegistrationResult
 
 __all__ = [
@@ -65,6 +65,9 @@ DEFAULT_CONFIG: dict = {
     # (nonrigid/pruners.py); ``--pruner none`` passes every match through.
     "pruner": {"name": "consistency"},
     "backend": {"name": "ndp"},
+    # After the deform stage, a mesh source is moved onto the target surface (nonrigid/refine.py); ``auto`` is
+    # ``arap`` for a mesh source and ``none`` for a cloud, ``--refine none`` keeps the back-end's result.
+    "refine": {"name": "auto"},
     "seed": 0,
     "device": "cpu",
     "io": {"max_points": 30000, "gt": "auto"},
@@ -115,6 +118,7 @@ def resolve_config(
     matcher: str | None = None,
     backend: str | None = None,
     pruner: str | None = None,
+    refine: str | None = None,
     seed: int | None = None,
     device: str | None = None,
     base: dict | None = None,
@@ -134,11 +138,13 @@ def resolve_config(
         config["backend"] = {"name": backend} if config["backend"].get("name") != backend else config["backend"]
     if pruner is not None:
         config["pruner"] = {"name": pruner} if config["pruner"].get("name") != pruner else config["pruner"]
+    if refine is not None:
+        config["refine"] = {"name": refine} if config["refine"].get("name") != refine else config["refine"]
     apply_overrides(config, overrides)
     unknown = sorted(set(config) - set(DEFAULT_CONFIG))
     if unknown:
         raise InputError("--config/--set", f"unknown top-level key(s): {', '.join(unknown)}")
-    for section in ("matcher", "pruner", "backend"):
+    for section in ("matcher", "pruner", "backend", "refine"):
         if not isinstance(config[section], dict) or not config[section].get("name"):
             raise InputError("--config/--set", f"{section} must be a mapping with a 'name'")
     if config["device"] not in ("cpu", "cuda") and not str(config["device"]).startswith("cuda:"):
@@ -180,6 +186,10 @@ class Pipeline:
                                    seed=config["seed"])
         # Fail on bad back-end options now rather than after matching.
         build_backend(self.backend_name, _plugin_options(config["backend"]), device=self.device, seed=config["seed"])
+        self.refine_name = config["refine"]["name"]
+        self.refiners = {name: build_refiner(name, _plugin_options(config["refine"]) if name != "none" else {},
+                                             device=self.device, seed=config["seed"])
+                         for name in _refiner_names(self.refine_name)}
 
     def load(self, source=None, target=None, pair=None) -> PointCloudPair:
         """The pair of ``run`` (``source``/``target`` files or a 4DMatch ``pair`` .npz) and of ``eval``.
@@ -228,13 +238,14 @@ class Pipeline:
         if frame["scale"] == 1.0 and frame["pose"] is None:  # already in the models' frame: exactly as before
             result, _ = self._match_then_register(pair, seed, timings)
             result.diagnostics.update(frame["diagnostics"])
-            return result
+            return _with_mesh_quality(result, frame["metres_per_unit"])
         from .normalize import move_target, scale_pair
 
         inner = scale_pair(pair, frame["scale"])
         if frame["pose"] is not None:
             inner = move_target(inner, *frame["pose"])
-        return self._to_user_frame(pair, *self._match_then_register(inner, seed, timings), frame)
+        result = self._to_user_frame(pair, *self._match_then_register(inner, seed, timings), frame)
+        return _with_mesh_quality(result, frame["metres_per_unit"])
 
     def _frame(self, pair: PointCloudPair, seed: int) -> tuple[dict, dict]:
         """The normalise and rigid-init stages: ``({"scale", "metres_per_unit", "pose", "diagnostics"}, timings)``.
@@ -321,6 +332,31 @@ class Pipeline:
         raw = corr if uses_matches else None
         return self._register(pair, raw, seed, timings={**timings, "match": match_seconds}), raw
 
+    def _refine(self, pair: PointCloudPair, deformation, flow: torch.Tensor, timings: dict,
+                diagnostics: dict) -> tuple:
+        """The refine stage (nonrigid/refine.py) on the deform stage's ``flow`` (N, 3): (deformation, flow), both
+        the refined ones when a refiner ran (a :class:`~nonrigid.refine.RefinedDeformation` reproduces the refined
+        source vertices), else as they came. Records ``timings["refine"]`` and ``diagnostics["refine"]``."""
+        from .refine import RefinedDeformation
+
+        name = _resolve_refiner(self.refine_name, pair)
+        if name == "none":
+            diagnostics["refine"] = {"name": "none"}
+            return deformation, flow
+        t0 = time.perf_counter()
+        warped = pair.src + flow
+        with torch.no_grad():
+            refined, info = self.refiners[name].refine(pair, warped)
+        timings["refine"] = time.perf_counter() - t0
+        diagnostics["refine"] = {"name": name, **info}
+        if info.get("skipped"):
+            warnings.warn(f"refine {name}: skipped ({info['skipped']})")
+        if refined is warped:
+            return deformation, flow
+        if not torch.isfinite(refined).all():
+            raise NumericalError("refine", f"{pair.name}: the refinement produced non-finite vertices")
+        return RefinedDeformation(deformation, pair.src, refined - warped), refined - pair.src
+
     def _register(self, pair: PointCloudPair, corr: Optional[Correspondences], seed: int | None,
                   timings: Optional[dict]) -> RegistrationResult:
         seed = self.config["seed"] if seed is None else seed
@@ -347,10 +383,14 @@ class Pipeline:
             timings["prune"] = time.perf_counter() - t0
             diagnostics["prune"] = dict(corr.meta.get("prune", {}))
             diagnostics["num_correspondences_kept"] = len(corr)
+        pruned = corr
+        if pair.landmarks is not None:  # the user's landmarks join after the pruner, which never drops them
+            corr = _with_landmarks(corr if uses_matches else None, pair)
+            diagnostics["num_landmarks"] = len(pair.landmarks)
 
         t0 = time.perf_counter()
         backend = build_backend(self.backend_name, _plugin_options(self.config["backend"]), device=self.device, seed=seed)
-        deformation = backend.fit(pair, corr if uses_matches else None)
+        deformation = backend.fit(pair, corr if uses_matches or pair.landmarks is not None else None)
         synchronize(self.device)
         timings["deform"] = time.perf_counter() - t0
         diagnostics["backend"] = dict(getattr(deformation, "diagnostics", {}))
@@ -362,11 +402,12 @@ class Pipeline:
         timings["interpolate"] = time.perf_counter() - t0
         if not torch.isfinite(flow).all():
             raise NumericalError("interpolate", f"{pair.name}: the fitted deformation produced non-finite flow")
+        deformation, flow = self._refine(pair, deformation, flow, timings, diagnostics)
 
         t0 = time.perf_counter()
         metrics = evaluate(pair, flow, raw_corr if uses_matches else None, self.eval_cfg)
         if metrics is not None and uses_matches:
-            metrics["pruned"] = correspondence_metrics(pair, corr, self.eval_cfg)
+            metrics["pruned"] = correspondence_metrics(pair, pruned, self.eval_cfg)
         timings["evaluate"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         diagnostics.update(chamfer_diagnostics(pair.src, pair.src + flow, pair.tgt, seed))
@@ -380,6 +421,63 @@ def _scaled(corr: Correspondences, factor: float) -> Correspondences:
         return corr
     return Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points * factor, corr.tgt_points * factor,
                            corr.confidence, dict(corr.meta))
+
+
+def _refiner_names(name: str) -> list[str]:
+    """The refiner plugins a ``refine.name`` may use: ``auto`` is ``arap`` for a mesh source, ``none`` otherwise."""
+    return ["arap", "none"] if name == "auto" else [name]
+
+
+def _resolve_refiner(name: str, pair: PointCloudPair) -> str:
+    if name != "auto":
+        return name
+    return "arap" if pair.src_mesh is not None and len(pair.src_mesh.faces) else "none"
+
+
+def _with_landmarks(corr: Optional[Correspondences], pair: PointCloudPair) -> Correspondences:
+    """The back-end's correspondences: ``corr`` (None: none) with the pair's landmarks appended, confidence 1;
+    ``meta["landmarks"]`` counts them (the last rows)."""
+    lm = pair.landmarks
+    src_idx = lm.src_idx.to(pair.src.device)
+    points = pair.src.index_select(0, src_idx)
+    landmarks = Correspondences(src_idx, lm.tgt_idx.to(pair.src.device), points, lm.tgt_points.to(points),
+                                torch.ones(len(lm), dtype=points.dtype, device=points.device))
+    if corr is None or len(corr) == 0:
+        meta = {} if corr is None else dict(corr.meta)
+        return Correspondences(landmarks.src_idx, landmarks.tgt_idx, landmarks.src_points, landmarks.tgt_points,
+                               landmarks.confidence, {**meta, "landmarks": len(lm)})
+    return Correspondences(torch.cat([corr.src_idx, landmarks.src_idx]), torch.cat([corr.tgt_idx, landmarks.tgt_idx]),
+                           torch.cat([corr.src_points, landmarks.src_points.to(corr.src_points)]),
+                           torch.cat([corr.tgt_points, landmarks.tgt_points.to(corr.tgt_points)]),
+                           torch.cat([corr.confidence, landmarks.confidence.to(corr.confidence)]),
+                           {**corr.meta, "landmarks": len(lm)})
+
+
+def _with_mesh_quality(result: RegistrationResult, metres_per_unit: float) -> RegistrationResult:
+    """``result`` with the mesh-quality report (:func:`nonrigid.meshops.mesh_quality`, lengths in metres) in
+    ``diagnostics["mesh_quality"]`` and, when there are metrics, ``metrics["mesh_quality"]``; a cloud source has
+    none. Its seconds go to ``timings["mesh_quality"]``."""
+    from .meshops import mesh_quality
+
+    pair = result.pair
+    if pair.src_mesh is None or len(pair.src_mesh.faces) == 0:
+        return result
+    t0 = time.perf_counter()
+    mpu = float(metres_per_unit)
+    src = pair.src.detach().cpu().double().numpy() * mpu
+    warped = result.warped_src.detach().cpu().double().numpy() * mpu
+    tgt = pair.tgt.detach().cpu().double().numpy() * mpu
+    lm_idx = lm_pts = None
+    if pair.landmarks is not None:
+        lm_idx = pair.landmarks.src_idx.cpu().numpy()
+        lm_pts = pair.landmarks.tgt_points.detach().cpu().double().numpy() * mpu
+    quality = mesh_quality(src, warped, np.asarray(pair.src_mesh.faces), tgt,
+                           None if pair.tgt_mesh is None else np.asarray(pair.tgt_mesh.faces), lm_idx, lm_pts)
+    result.diagnostics["mesh_quality"] = quality
+    if result.metrics is not None:
+        result.metrics["mesh_quality"] = quality
+    result.timings["mesh_quality"] = time.perf_counter() - t0
+    return result
 
 
 WARP_CHUNK = 1 << 18

@@ -13,6 +13,8 @@ must raise :class:`nonrigid.errors.InputError` for unknown or bad options.
 - Pruner: ``prune(pair: PointCloudPair, correspondences: Correspondences) -> Correspondences``, a subset
   with updated confidences and ``meta["prune"]`` saying what was dropped and why (``nonrigid.pruners.prune_meta``)
 - Backend: ``fit(pair: PointCloudPair, correspondences: Correspondences | None) -> Deformation``
+- Refiner (``nonrigid.refiners``): ``refine(pair: PointCloudPair, warped: (N, 3) tensor) -> (vertices (N, 3),
+  diagnostics dict)``, the warped source moved onto the target surface (``nonrigid.refine``)
 """
 
 from __future__ import annotations
@@ -24,13 +26,15 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["MATCHER_GROUP", "PRUNER_GROUP", "BACKEND_GROUP", "available", "load_plugin", "build_matcher",
-           "build_pruner", "build_backend"]
+__all__ = ["MATCHER_GROUP", "PRUNER_GROUP", "BACKEND_GROUP", "REFINER_GROUP", "available", "load_plugin",
+           "build_matcher", "build_pruner", "build_backend", "build_refiner"]
 
 MATCHER_GROUP = "nonrigid.matchers"
 PRUNER_GROUP = "nonrigid.pruners"
 BACKEND_GROUP = "nonrigid.backends"
-_KINDS = {MATCHER_GROUP: "matcher", PRUNER_GROUP: "pruner", BACKEND_GROUP: "backend"}
+REFINER_GROUP = "nonrigid.refiners"
+_KINDS = {MATCHER_GROUP: "matcher", PRUNER_GROUP: "pruner", BACKEND_GROUP: "backend", REFINER_GROUP: "refiner"}
+_FLAGS = {REFINER_GROUP: "--refine"}
 
 
 def _entry_points(group: str) -> dict[str, metadata.EntryPoint]:
@@ -47,7 +51,8 @@ def load_plugin(group: str, name: str) -> Any:
     eps = _entry_points(group)
     if name not in eps:
         kind = _KINDS.get(group, group)
-        raise InputError(f"--{kind}", f"unknown {kind} {name!r}; available: {', '.join(sorted(eps)) or 'none'}")
+        raise InputError(_FLAGS.get(group, f"--{kind}"),
+                         f"unknown {kind} {name!r}; available: {', '.join(sorted(eps)) or 'none'}")
     return eps[name].load()
 
 
@@ -65,3 +70,7 @@ def build_pruner(name: str, options: dict | None = None, *, device="cpu", seed: 
 
 def build_backend(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
     return _build(BACKEND_GROUP, name, options or {}, device, seed)
+
+
+def build_refiner(name: str, options: dict | None = None, *, device="cpu", seed: int = 0) -> Any:
+    return _build(REFINER_GROUP, name, options or {}, device, seed)

@@ -21,6 +21,7 @@ from .fsutil import to_plain
 
 __all__ = [
     "MeshData",
+    "Landmarks",
     "PointCloudPair",
     "Correspondences",
     "Deformation",
@@ -48,6 +49,29 @@ class MeshData:
 
 
 @dataclass
+class Landmarks:
+    """User landmarks: source point ``src_idx[k]`` should land on ``tgt_points[k]``.
+
+    Fields:
+        src_idx: (K,) int64 indices into ``pair.src``.
+        tgt_points: (K, 3) float positions in the target's frame (given, or the target points named by index).
+        tgt_idx: (K,) int64 index into ``pair.tgt`` of the named (or the nearest) target point.
+        source: where they came from (a file path, or ``<array (K, C)>``).
+    """
+
+    src_idx: torch.Tensor
+    tgt_points: torch.Tensor
+    tgt_idx: torch.Tensor
+    source: str = ""
+
+    def __len__(self) -> int:
+        return int(self.src_idx.shape[0])
+
+    def to(self, device: torch.device | str) -> "Landmarks":
+        return Landmarks(self.src_idx.to(device), self.tgt_points.to(device), self.tgt_idx.to(device), self.source)
+
+
+@dataclass
 class PointCloudPair:
     """A source and a target cloud, with ground truth where it is known.
 
@@ -62,6 +86,7 @@ class PointCloudPair:
             defines the visible (``vis``) subset of source points.
         metric_index: (P,) int64 source indices used by NFMR, or None (then every point is used).
         meta: free-form provenance (file paths, overlap, ...).
+        landmarks: user landmarks (:class:`Landmarks`, in this pair's frame), or None.
     """
 
     src: torch.Tensor
@@ -75,6 +100,7 @@ class PointCloudPair:
     gt_correspondences: Optional[torch.Tensor] = None
     metric_index: Optional[torch.Tensor] = None
     meta: dict = field(default_factory=dict)
+    landmarks: Optional[Landmarks] = None
 
     def __post_init__(self) -> None:
         for label, pts in (("src", self.src), ("tgt", self.tgt)):
@@ -127,6 +153,7 @@ class PointCloudPair:
             tgt_mesh=self.tgt_mesh, gt_s2t_flow=mv(self.gt_s2t_flow), gt_rot=mv(self.gt_rot),
             gt_trans=mv(self.gt_trans), gt_correspondences=mv(self.gt_correspondences),
             metric_index=mv(self.metric_index), meta=dict(self.meta),
+            landmarks=None if self.landmarks is None else self.landmarks.to(device),
         )
 
 

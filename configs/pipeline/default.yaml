@@ -6,6 +6,8 @@ pruner:
   name: consistency   # drops matches inconsistent with a smooth deformation; `none` keeps all
 backend:
   name: ndp
+refine:
+  name: auto   # arap (onto the target surface) for a mesh source, none for a cloud; `none` keeps the back-end's fit
 seed: 0
 device: cpu
 io:

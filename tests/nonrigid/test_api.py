@@ -99,8 +99,9 @@ def test_every_input_kind_gives_the_same_registration(sphere_meshes, mesh_files)
         "open3d mesh": (o3d_mesh(src), o3d_mesh(tgt)),
         "mixed": (mesh_files[0], tv),
     }
-    # matcher none: nothing is seeded by the pair's name, so every kind must give the same flow
-    regs = {name: nonrigid.register(a, b, matcher="none", **FAST) for name, (a, b) in kinds.items()}
+    # matcher none: nothing is seeded by the pair's name, so every kind must give the same flow; refine none: the
+    # mesh kinds would otherwise be refined onto the target surface and the cloud kinds not
+    regs = {name: nonrigid.register(a, b, matcher="none", refine="none", **FAST) for name, (a, b) in kinds.items()}
     reference = regs["numpy"].flow
     for name, reg in regs.items():
         assert reg.flow.shape == sv.shape, name
@@ -275,8 +276,10 @@ def test_bad_target_and_pair_inputs(tmp_path, mesh_files):
         nonrigid.register(pair, good, matcher="none")
     with pytest.raises(InputError, match=r"^config: expected a YAML file path or a dict"):
         nonrigid.register(good, good, config=3)
-    with pytest.raises(NotImplementedError, match="landmarks"):
-        nonrigid.register(*mesh_files, landmarks=np.zeros((3, 2), dtype=int))
+    with pytest.raises(InputError, match=r"^landmarks: row 1: source index 100000 is out of range"):
+        nonrigid.register(*mesh_files, landmarks=np.array([[0, 0], [100000, 0]]))
+    with pytest.raises(InputError, match=r"^landmarks: expected rows of 2 numbers"):
+        nonrigid.register(*mesh_files, landmarks=np.zeros((3, 3)))
 
 
 def test_bad_points_to_warp_and_failed_saves(tmp_path, sphere_meshes):

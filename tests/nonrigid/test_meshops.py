@@ -1,0 +1,108 @@
+"""Mesh geometry and the mesh-quality report against closed-form values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from nonrigid.meshops import (boundary_vertices, closest_point_on_triangles, edge_distortion, flipped_faces,
+                              folded_faces, mesh_edges, mesh_quality, surface_distance, vertex_areas, vertex_normals)
+
+
+def _cube():
+    mesh = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def test_cube_scaled_by_two_has_edge_distortion_exactly_one():
+    verts, faces = _cube()
+    report = mesh_quality(verts, 2.0 * verts, faces, 2.0 * verts, faces)
+    assert report["edge_distortion"] == {"p50": 1.0, "p90": 1.0, "p99": 1.0}
+    assert report["surface_distance"]["max"] == 0.0 and report["surface_distance"]["to"] == "surface"
+    assert report["flipped_faces"] == 0 and report["folded_faces"] == 0 and report["num_faces"] == 12
+    assert report["landmark_error"] is None and report["num_landmarks"] == 0
+
+
+def test_one_flipped_face_is_counted_once():
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    warped = verts.copy()
+    warped[3] = [-0.5, -0.5, 0.0]  # vertex 3 crosses edge 1-2: the second triangle turns over
+    flipped = flipped_faces(verts, warped, faces)
+    assert flipped.tolist() == [False, True]
+    assert mesh_quality(verts, warped, faces, verts, faces)["flipped_faces"] == 1
+
+
+def test_folds_in_a_flat_grid_are_the_triangles_of_negative_signed_area():
+    n = 7
+    x, y = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+    verts = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    idx = np.arange(n * n).reshape(n, n)
+    quads = np.c_[idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()]
+    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    warped = verts.copy()
+    warped[idx[3, 3]] += [1.6, 0.9, 0.0]  # the centre vertex pushed across its neighbours
+    e1, e2 = warped[faces[:, 1]] - warped[faces[:, 0]], warped[faces[:, 2]] - warped[faces[:, 0]]
+    negative = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) < 0  # closed form: signed area in the plane
+    assert 0 < negative.sum() < 6
+    assert flipped_faces(verts, warped, faces).tolist() == negative.tolist()
+    assert folded_faces(verts, warped, faces).tolist() == negative.tolist()
+    report = mesh_quality(verts, warped, faces, verts, faces)
+    assert report["flipped_faces"] == report["folded_faces"] == int(negative.sum())
+
+
+def test_a_turn_of_the_whole_mesh_is_no_flip():
+    verts, faces = _cube()
+    turn = trimesh.transformations.rotation_matrix(np.pi, [0, 1, 0])[:3, :3]  # 180 degrees
+    turned = verts @ turn.T
+    # the plain definition counts the pose: the x and z sides turn their normals round, the y sides do not
+    assert flipped_faces(verts, turned, faces).sum() == 8
+    assert flipped_faces(verts, turned, faces, remove_rotation=True).sum() == 0
+    assert folded_faces(verts, turned, faces).sum() == 0
+    assert mesh_quality(verts, turned, faces, turned, faces)["flipped_faces"] == 0
+
+
+def test_edge_distortion_of_a_stretch():
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    stretched = verts * np.array([1.5, 1.0, 1.0])  # x edge 1.5 long, y edge unchanged, diagonal sqrt(3.25)
+    values = np.sort(edge_distortion(verts, stretched, mesh_edges(np.array([[0, 1, 2]]))))
+    np.testing.assert_allclose(values, np.sort([0.5, 0.0, np.sqrt(3.25) / np.sqrt(2.0) - 1.0]))
+
+
+def test_surface_distance_to_a_mesh_and_to_points():
+    verts, faces = _cube()  # the cube [-0.5, 0.5]^3
+    points = np.array([[0.0, 0.0, 0.8], [0.1, 0.2, 0.5], [0.9, 0.9, 0.0], [0.0, 0.0, 0.0]])
+    expected = [0.3, 0.0, np.hypot(0.4, 0.4), 0.5]
+    np.testing.assert_allclose(surface_distance(points, verts, faces), expected, atol=1e-12)
+    # to points: the nearest corner
+    corner = np.array([[0.5, 0.5, 0.5]])
+    np.testing.assert_allclose(surface_distance(corner + [0, 0, 0.25], verts), [0.25])
+
+
+def test_closest_point_on_triangles_against_a_dense_sampling():
+    rng = np.random.default_rng(0)
+    a, b, c, p = (rng.normal(size=(200, 3)) for _ in range(4))
+    closest = closest_point_on_triangles(p, a, b, c)
+    dist = np.linalg.norm(closest - p, axis=1)
+    u, v = np.meshgrid(np.linspace(0, 1, 120), np.linspace(0, 1, 120))
+    inside = (u + v) <= 1
+    u, v = u[inside], v[inside]
+    for i in range(len(p)):
+        samples = a[i] + np.outer(u, b[i] - a[i]) + np.outer(v, c[i] - a[i])
+        sampled = np.linalg.norm(samples - p[i], axis=1).min()
+        assert dist[i] <= sampled + 1e-12  # never farther than a point of the triangle
+        assert sampled - dist[i] < 0.05  # and on the triangle (within the sampling's resolution)
+
+
+def test_landmark_error_and_normals_areas_boundary():
+    verts, faces = _cube()
+    warped = verts + np.array([0.0, 0.0, 0.1])
+    report = mesh_quality(verts, warped, faces, verts, faces, np.array([0, 1]), verts[[0, 1]])
+    assert report["landmark_error"] == pytest.approx(0.1) and report["num_landmarks"] == 2
+    assert vertex_areas(verts, faces).sum() == pytest.approx(6.0)
+    normals = vertex_normals(verts, faces)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", normals, verts) > 0, True)  # outward
+    assert not boundary_vertices(faces, len(verts)).any()
+    open_faces = faces[2:]  # one side removed: its four corners are the border
+    assert boundary_vertices(open_faces, len(verts)).sum() == 4
