@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .errors import InputError, NumericalError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "console_main", "build_parser"]
 
 log = logging.getLogger("nonrigid")
 
@@ -459,7 +459,14 @@ def _exit_without_teardown(code: int) -> None:
     os._exit(code)
 
 
-def main(argv: list[str] | None = None) -> int:
+def console_main() -> int:
+    """The ``nonrigid`` console script, ``python -m nonrigid`` and ``run_pipeline.py``: :func:`main` on
+    ``sys.argv``, and a finished ``run`` / ``demo`` ends the process at once (:func:`_exit_without_teardown`).
+    :func:`main` itself always returns, so a program that calls it keeps running."""
+    return main(None, _fast_exit=True)
+
+
+def main(argv: list[str] | None = None, _fast_exit: bool = False) -> int:
     import time
 
     from .progress import process_seconds
@@ -480,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _show_warning
     try:
         code = int(args.func(args) or 0)
-        if argv is None and code == 0 and getattr(args, "command", None) in _FAST_EXIT_COMMANDS:
+        if _fast_exit and code == 0 and getattr(args, "command", None) in _FAST_EXIT_COMMANDS:
             _exit_without_teardown(code)
         return code
     except InputError as exc:

@@ -158,3 +158,18 @@ def test_failed_rerun_keeps_previous_outputs(tmp_path):
     assert main(["run", "--pair", str(bad), "--backend", "identity", "--out", str(out), "--quiet"]) == 2
     # every file as it was; only the (empty, hidden) lock file of the failed run is new
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != LOCK_NAME} == before
+
+
+def test_main_without_argv_returns_to_the_calling_program(tmp_path):
+    """Only the console script ends the process after a run; a program calling main() keeps running."""
+    import subprocess
+    import sys
+
+    from nonrigid.demo import demo_pair_path
+
+    code = ("import sys; from nonrigid.cli import main; sys.argv = ['nonrigid', 'run', '--pair', sys.argv[1], "
+            "'--matcher', 'gt', '--backend', 'rigid', '--out', sys.argv[2], '--quiet', '--no-preview']; "
+            "print('returned', main())")
+    proc = subprocess.run([sys.executable, "-c", code, str(demo_pair_path()), str(tmp_path / "o")],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "returned 0" in proc.stdout, proc.stderr
