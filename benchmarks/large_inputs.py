@@ -82,10 +82,10 @@ def write_case(folder: Path, testdata: Path, levels: int) -> tuple[Path, Path, i
 
 
 def run_command(source: Path, target: Path, out: Path, config: Path | None) -> list[str]:
-    """``nonrigid run --source A --target B --out O [--config C] --quiet`` (the console script beside Python)."""
+    """``nonrigid run --source A --target B --out O [--config C] --quiet`` (the console script beside Python, else
+    ``python -m nonrigid``)."""
     script = Path(sys.executable).with_name("nonrigid")
-    prefix = [str(script)] if script.is_file() else [sys.executable, "-c",
-                                                      "import sys; from nonrigid.cli import main; sys.exit(main())"]
+    prefix = [str(script)] if script.is_file() else [sys.executable, "-m", "nonrigid"]
     cmd = prefix + ["run", "--source", str(source), "--target", str(target), "--out", str(out), "--quiet"]
     if config is not None:
         cmd += ["--config", str(config)]

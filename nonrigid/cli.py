@@ -211,7 +211,7 @@ def _run_one(args, config: dict, out: Path, source=None, target=None, pair=None,
     records the seed used (``seed``) and how it was derived (``seed_derivation``).
 
     Timings: report.json's ``timings_s`` start with ``startup`` (from the process start to ``main``: Python and
-    the imports before it; 0 when ``main`` was called with arguments, inside another program), ``setup`` (from
+    the imports before it; 0 unless the console script ran it: a program that calls ``main`` started earlier), ``setup`` (from
     ``main`` to a built pipeline: arguments, config, plugins, weights) and ``load`` (reading and checking the
     files), then the pipeline's stages; ``total`` runs from the start of the command to just before report.json
     is written. Progress bars (stderr) unless ``--quiet``.
@@ -472,8 +472,9 @@ def main(argv: list[str] | None = None, _fast_exit: bool = False) -> int:
     from .progress import process_seconds
 
     main_started = time.perf_counter()
-    # the command line (argv None): count the seconds before main too, from the process start
-    before_main = (process_seconds() or 0.0) if argv is None else 0.0
+    # the console script: count the seconds before main too, from the process start (a program that calls main()
+    # started long before this command)
+    before_main = (process_seconds() or 0.0) if _fast_exit else 0.0
     parser = build_parser()
     args = parser.parse_args(argv)
     global _CLOCK
