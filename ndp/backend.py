@@ -26,10 +26,21 @@ __all__ = ["NDPBackend"]
 
 DEFAULT_CHAMFER_PRESET = "reference_consecutive"
 DEFAULT_LANDMARK_PRESET = "robust"
+USER_LANDMARK_PRESET = "chamfer_landmarks"
 
 
-def _default_preset(has_correspondences: bool) -> str:
+def _default_preset(has_correspondences: bool, user_landmarks_only: bool = False) -> str:
+    if user_landmarks_only:
+        return USER_LANDMARK_PRESET
     return DEFAULT_LANDMARK_PRESET if has_correspondences else DEFAULT_CHAMFER_PRESET
+
+
+def _only_user_landmarks(correspondences: Optional[Correspondences]) -> bool:
+    """True when every correspondence is a user landmark (the pipeline marks them ``meta["landmarks"]``: the last
+    rows), i.e. there was no matcher."""
+    if correspondences is None or not len(correspondences):
+        return False
+    return int(correspondences.meta.get("landmarks", 0) or 0) == len(correspondences)
 
 
 class NDPBackend:
@@ -41,7 +52,9 @@ class NDPBackend:
     docs/NDP.md and docs/ndp_cactus.json; ``--set backend.preset=reference`` gives the reference's
     cumulative counter) when it gets no correspondences and ``robust`` (confidence-weighted
     Geman-McClure landmarks whose scale anneals over the pyramid, plus a truncated chamfer term for the
-    parts the correspondences do not cover; docs/PRUNING.md) when it gets a ``Correspondences`` object.
+    parts the correspondences do not cover; docs/PRUNING.md) when it gets a ``Correspondences`` object, and
+    ``chamfer_landmarks`` (the chamfer fit plus an l2 landmark term) when those are only the user's landmarks
+    (``run --landmarks`` with ``--matcher none``; the pipeline marks them in ``meta["landmarks"]``).
     With fewer than ``min_trusted_landmarks`` usable matches, or fewer that agree with the robust fit, it
     returns the chamfer-only fit of ``reference_consecutive`` with a warning and records why. ``loss: auto`` resolves to
     chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
@@ -56,16 +69,16 @@ class NDPBackend:
         if "preset" in self.options:
             self._config(has_correspondences=False)
         else:
-            for name in (DEFAULT_CHAMFER_PRESET, DEFAULT_LANDMARK_PRESET):
+            for name in (DEFAULT_CHAMFER_PRESET, DEFAULT_LANDMARK_PRESET, USER_LANDMARK_PRESET):
                 NDPConfig.from_options(self._with_seed({**self.options, "preset": name}))
 
     def _with_seed(self, options: dict) -> dict:
         options.setdefault("seed", self.seed)
         return options
 
-    def _config(self, has_correspondences: bool) -> NDPConfig:
+    def _config(self, has_correspondences: bool, user_landmarks_only: bool = False) -> NDPConfig:
         options = dict(self.options)
-        options.setdefault("preset", _default_preset(has_correspondences))
+        options.setdefault("preset", _default_preset(has_correspondences, user_landmarks_only))
         return NDPConfig.from_options(self._with_seed(options))
 
     def _chamfer_config(self) -> NDPConfig:
@@ -78,7 +91,8 @@ class NDPBackend:
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
         """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
         t0 = time.perf_counter()
-        cfg = self._config(correspondences is not None)
+        user_only = _only_user_landmarks(correspondences)
+        cfg = self._config(correspondences is not None, user_only)
         src = pair.src.to(self.device)
         if not src.is_floating_point():
             src = src.float()
@@ -88,7 +102,7 @@ class NDPBackend:
             src_l = correspondences.src_points.to(device=self.device, dtype=src.dtype)
             tgt_l = correspondences.tgt_points.to(device=self.device, dtype=src.dtype)
             weights = correspondences.confidence.to(device=self.device, dtype=src.dtype)
-        preset = self.options.get("preset", _default_preset(correspondences is not None))
+        preset = self.options.get("preset", _default_preset(correspondences is not None, user_only))
         fallback = None
         if src_l is not None and cfg.min_trusted_landmarks > 0:
             usable = int((weights > 0).sum()) if cfg.use_confidence else int(src_l.shape[0])

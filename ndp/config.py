@@ -191,6 +191,12 @@ PRESETS: dict[str, dict] = {
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0,
     },
+    # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
+    # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of
+    # exact landmarks steers the fit without outweighing the surface: on the cactus scan with 10 landmarks the
+    # per-vertex error is 10.7 mm against 13.6 mm for chamfer alone and 40.6 mm for the robust preset, which
+    # was tuned for hundreds of learned matches (bench --only template; docs/REFINE.md).
+    "chamfer_landmarks": {"loss": "mixed", "levels": 9, "patience_reset": True, "w_cd": 0.1},
 }
 """Named override sets on top of the :class:`NDPConfig` defaults."""
 
@@ -201,6 +207,8 @@ _NOTES = {
     "mixed": "landmarks (Geman-McClure, confidence-weighted) + 0.1 x truncated chamfer (docs/NDP.md)",
     "robust": "mixed with an annealed robust scale and a chamfer-only refit: the default with correspondences "
               "(docs/PRUNING.md)",
+    "chamfer_landmarks": "chamfer NDP plus user landmarks as an l2 term (chamfer weight 0.1): the default when the "
+                         "only correspondences are the user's landmarks (docs/REFINE.md)",
 }
 """One line per preset for the header of its YAML file."""
 

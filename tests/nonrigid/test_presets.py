@@ -376,11 +376,14 @@ def captured(values: dict, before: dict) -> str:
 def test_ndp_presets_are_bit_identical_to_before():
     from ndp.config import PRESETS, NDPConfig, preset
 
-    assert list(PRESETS) == list(NDP_BEFORE)
+    assert list(PRESETS)[: len(NDP_BEFORE)] == list(NDP_BEFORE)  # later presets are additions
     for name, before in NDP_BEFORE.items():
         assert captured(dataclasses.asdict(preset(name)), before) == repr(before), name
         assert NDPConfig.from_options({"preset": name}) == preset(name)
     assert preset("lndp", levels=4) == dataclasses.replace(preset("lndp"), levels=4)
+    # the user-landmark preset (run --landmarks with --matcher none): the chamfer default plus an l2 landmark term
+    assert list(PRESETS)[len(NDP_BEFORE):] == ["chamfer_landmarks"]
+    assert preset("chamfer_landmarks") == dataclasses.replace(preset("reference_consecutive"), loss="mixed", w_cd=0.1)
 
 
 def test_diffpcr_presets_are_bit_identical_to_before():
