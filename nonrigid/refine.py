@@ -15,7 +15,7 @@ Refiners are plugins (entry-point group ``nonrigid.refiners``; ``Refiner(options
 
       E(p, R) = α Σ_i Σ_{j∈N(i)} ‖(p_i − p_j) − R_i (r_i − r_j)‖²           (ARAP, uniform edge weights)
               + Σ_i w_i ‖p_i − q_i‖²                                        (data, gated)
-              + λ Σ_{i unmatched} ‖p_i − p0_i‖²                              (stay where the fit put it)
+              + λ Σ_{i unmatched} ‖p_i − s_i‖²                               (stay: see below)
               + β Σ_l ‖p_{s_l} − t_l‖²                                      (landmarks)
 
   minimised by alternation (Sorkine & Alexa 2007): per-vertex rotations R_i by SVD, then one sparse
@@ -129,8 +129,10 @@ class ArapConfig:
     """Neighbours for a cloud target's normals, rim test and denoising."""
     denoise: bool = True
     """Project a cloud target's points onto the plane of their neighbours before matching."""
-    prior_weight: float = 0.1
-    """Weight λ pulling an unmatched vertex to where the fit put it, relative to a matched vertex's data weight."""
+    prior_weight: float = 1.0
+    """Weight λ holding an unmatched vertex where it is, relative to a matched vertex's data weight: where the fit put
+    it while it never had a match (the parts a partial scan does not see move only as much as their seen neighbours
+    drag them), else where the last iteration left it."""
     landmark_weight: float = 100.0
     """Weight β of one landmark, relative to a matched vertex's data weight: at the stiff steps a landmark moves its
     whole neighbourhood, at the soft ones it holds its vertex on its target."""
@@ -236,7 +238,8 @@ def estimate_normals(points: np.ndarray, k: int = 16, boundary_ratio: float = 0.
     Args:
         points: (M, 3) float.
         k: neighbours per point (the point itself included).
-        boundary_ratio: see :attr:`ArapConfig.boundary_ratio`.
+        boundary_ratio: see :attr:`ArapConfig.boundary_ratio`; a point is on the rim when its neighbours' centroid
+            is that far off and at least two of its seven nearest are too.
 
     Returns:
         normals (M, 3) unit, unoriented; boundary (M,) bool; projected (M, 3) the points moved along their
@@ -258,6 +261,8 @@ def estimate_normals(points: np.ndarray, k: int = 16, boundary_ratio: float = 0.
     tangential = shift - normals * np.einsum("ij,ij->i", shift, normals)[:, None]
     spread = np.linalg.norm(nbrs[:, 1:] - pts[:, None, :], axis=2).mean(axis=1)
     boundary = np.linalg.norm(tangential, axis=1) > boundary_ratio * np.maximum(spread, 1e-300)
+    # a rim is a band: a flagged point with fewer than two flagged among its 7 nearest is sampling noise
+    boundary &= boundary[idx[:, 1:8]].sum(axis=1) >= 2
     projected = pts + normals * np.einsum("ij,ij->i", shift, normals)[:, None]
     return normals, boundary, projected
 
@@ -592,6 +597,7 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     p = p0.copy()
     reference_normals = face_normals(p0, faces, unit=False)  # a triangle turned over from these is a fold
     frozen = np.zeros(len(p0), dtype=bool)  # vertices of folds: no data term from then on, only the prior
+    ever_matched = np.zeros(len(p0), dtype=bool)
     steps = []
     for length in cfg.schedule:
         ell = max(float(length), cfg.min_length_edges * mean_edge)
@@ -612,8 +618,11 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
             cg_its = 0
             for _repair in range(cfg.fold_repairs + 1):
                 use = valid & ~frozen
+                # an unmatched vertex stays where it is: where the fit put it if it never had a match (the parts
+                # a partial scan does not see), else where the refinement has brought it
+                stay = np.where(ever_matched[:, None], p, p0)
                 new_p, its = solve_step(lap, alpha, r, rotations, edges, use.astype(np.float64), targets,
-                                        np.where(use, 0.0, cfg.prior_weight), p0, lm_vertices, lm_targets,
+                                        np.where(use, 0.0, cfg.prior_weight), stay, lm_vertices, lm_targets,
                                         lm_weights, p,
                                         cfg.cg_tolerance, cfg.cg_max_iterations, labels, edge_weights)
                 cg_its += its
@@ -621,6 +630,7 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
                 if not folds.any():
                     break
                 frozen |= folds
+            ever_matched |= valid & ~frozen
             moved = float(np.linalg.norm(new_p - p, axis=1).max())
             p = new_p
             record["iterations"] += 1
