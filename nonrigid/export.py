@@ -15,7 +15,8 @@ reading back with ``trimesh.load(path, process=False)``):
         ``vt`` when UVs are present, ``vn`` (recomputed), and ``f a/a/a``-style faces that use the
         same index for position, UV and normal, so no reader needs to split or merge vertices.
         Positions are written with 9 significant digits (exact for float32). When the input mesh
-        carried a texture image, ``<stem>.mtl`` and ``<stem>_texture.png`` are written beside it.
+        carried a texture image, ``<stem>.mtl`` and ``<stem>_texture.png`` are written beside it;
+        vertex colours (of a mesh without UVs) go on the ``v`` lines as ``v x y z r g b`` (0-1, no alpha).
         Points: ``v`` lines only.
 .glb    trimesh's glTF exporter. With trimesh 4.x the vertex order, faces and UVs survive a
         trimesh round trip (positions are float32 in glTF; trimesh flips the V texture coordinate
@@ -251,7 +252,11 @@ def _write_obj(path: Path, verts, faces, uv, mesh) -> None:
     mtl_name = f"{path.stem}.mtl"
     if image is not None:
         lines.write(f"mtllib {mtl_name}\nusemtl material0\n")
-    np.savetxt(lines, verts, fmt="v %.9g %.9g %.9g")
+    colors = _vertex_colors(mesh, verts.shape[0]) if faces is not None and uv is None else None
+    if colors is None:
+        np.savetxt(lines, verts, fmt="v %.9g %.9g %.9g")
+    else:  # the common extension "v x y z r g b", colours in [0, 1] (the alpha channel is not kept)
+        np.savetxt(lines, np.c_[verts, colors[:, :3] / 255.0], fmt="v %.9g %.9g %.9g %.6f %.6f %.6f")
     if faces is None:
         text = lines.getvalue()
     else:
