@@ -35,18 +35,24 @@ __all__ = [
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
     """Undirected edges of a triangle mesh: (E, 2) int64, each edge once with ``i < j``, sorted."""
+    edges, _ = _unique_edges(faces)
+    return edges
+
+
+def _unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(edges (E, 2) with i < j, sorted; how many triangles use each (E,)). One int64 key per edge (i · n + j) and
+    a 1-D unique: the same result as ``np.unique(pairs, axis=0)``, which took 10 s for 2.7 M triangles."""
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     pairs.sort(axis=1)
-    return np.unique(pairs, axis=0)
+    n = int(faces.max()) + 1 if faces.size else 1
+    keys, counts = np.unique(pairs[:, 0] * n + pairs[:, 1], return_counts=True)
+    return np.stack([keys // n, keys % n], axis=1), counts
 
 
 def boundary_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     """(V,) bool: vertices on an edge that only one triangle uses (the border of an open mesh)."""
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    pairs.sort(axis=1)
-    edges, counts = np.unique(pairs, axis=0, return_counts=True)
+    edges, counts = _unique_edges(faces)
     mask = np.zeros(int(num_vertices), dtype=bool)
     mask[edges[counts == 1].reshape(-1)] = True
     return mask
@@ -243,10 +249,15 @@ def edge_distortion(src_vertices: np.ndarray, warped_vertices: np.ndarray, edges
     return np.abs(after[keep] / before[keep] - 1.0)
 
 
+SURFACE_DISTANCE_POINTS = 20_000
+"""Warped vertices whose surface distance :func:`mesh_quality` measures, at most (a seeded subset above)."""
+
+
 def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: np.ndarray,
                  target_points: np.ndarray, target_faces: Optional[np.ndarray] = None,
                  landmark_src_idx: Optional[np.ndarray] = None,
-                 landmark_tgt_points: Optional[np.ndarray] = None) -> dict:
+                 landmark_tgt_points: Optional[np.ndarray] = None,
+                 max_points: Optional[int] = SURFACE_DISTANCE_POINTS, seed: int = 0) -> dict:
     """The quality of a warped mesh against its target, as plain floats (lengths in the inputs' units).
 
     Args:
@@ -254,9 +265,12 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
         faces: (F, 3) the source's triangles.
         target_points: (M, 3) the target's vertices or points; ``target_faces`` (T, 3) when it is a mesh.
         landmark_src_idx: (K,) source vertex indices, ``landmark_tgt_points`` (K, 3) where they should land.
+        max_points, seed: a mesh of more vertices has its surface distance measured on a fixed random subset of
+            ``max_points`` of them (``seed``; the count is ``surface_distance.sampled``), so that the report does
+            not grow with the input (every vertex of a 1.35 M-vertex mesh took over 8 minutes); None: every vertex.
 
     Returns:
-        ``{"surface_distance": {"mean", "max", "p50", "p90", "to": "surface" | "points"},
+        ``{"surface_distance": {"mean", "max", "p50", "p90", "to": "surface" | "points", "sampled"},
         "landmark_error": mean distance of the warped landmark vertices to their targets (None without
         landmarks), "num_landmarks", "flipped_faces": triangles whose normal points against the source's
         (dot < 0, after the best global rotation: a part turned by more than 90° counts), "folded_faces":
@@ -265,7 +279,10 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
     """
     warped = np.asarray(warped_vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    dist = surface_distance(warped, target_points, target_faces)
+    measured = warped
+    if max_points is not None and len(warped) > max_points:
+        measured = warped[np.sort(np.random.default_rng(seed).choice(len(warped), int(max_points), replace=False))]
+    dist = surface_distance(measured, target_points, target_faces)
     distortion = edge_distortion(src_vertices, warped, mesh_edges(faces))
     landmark_error = None
     num_landmarks = 0
@@ -281,7 +298,7 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
     return {
         "surface_distance": {"mean": float(dist.mean()), "max": float(dist.max()), "p50": pct(dist, 50),
                              "p90": pct(dist, 90), "to": "surface" if target_faces is not None and len(target_faces)
-                             else "points"},
+                             else "points", "sampled": int(len(measured))},
         "landmark_error": landmark_error,
         "num_landmarks": num_landmarks,
         "flipped_faces": int(flipped_faces(src_vertices, warped, faces, remove_rotation=True).sum()),
