@@ -27,6 +27,9 @@ refine stage's seconds and the run's. Checks (full scan): mean surface distance 
 bounding-box diagonal, per-vertex error not above NDP's, no triangle flipped against the ground truth, the
 refine stage under 15 s.
 
+The refinement's defaults were chosen on this pair (and on the shape transfer below), so ``held_out`` measures
+the same full-scan rows (no Amberg) on cactus0 -> cactus4 and cactus8 -> cactus12, poses of the results page.
+
 Also: ``shape_transfer``, AlienSoldier -> Ortiz (ndp_shape_transfer, no ground truth): the surface distance
 to Ortiz with and without the refinement; ``scaling``: the refine stage alone on icospheres of 10 242, 40 962
 and 163 842 vertices fitted from a sphere 3 % too large onto an ellipsoid scan (seconds, seconds per
@@ -48,6 +51,8 @@ SCAN_POINTS = 50_000
 NUM_LANDMARKS = 10
 VIEW = np.array([1.0, 0.0, 0.0])
 LIMITS = {"surface_distance_of_extent": 1e-3, "refine_seconds": 15.0}
+HELD_OUT = ((0, 4), (8, 12))
+"""Pose pairs of the results page on which the same full-scan rows are measured (no defaults were chosen there)."""
 
 
 def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
@@ -118,20 +123,21 @@ def _row(src, warped, faces, truth, truth_faces, scan, landmarks, unseen, refine
 
 
 def _cactus_case(name: str, cactus: Path, scan: np.ndarray, unseen: np.ndarray, landmarks: np.ndarray,
-                 config: dict, quiet: bool) -> dict:
+                 config: dict, quiet: bool, poses: tuple[int, int] = (5, 13), amberg: bool = True) -> dict:
     import trimesh
 
     import nonrigid
 
-    src_mesh = trimesh.load(cactus / "cactus5.ply", process=False)
-    truth_mesh = trimesh.load(cactus / "cactus13.ply", process=False)
+    source = cactus / f"cactus{poses[0]}.ply"
+    src_mesh = trimesh.load(source, process=False)
+    truth_mesh = trimesh.load(cactus / f"cactus{poses[1]}.ply", process=False)
     src, faces = np.asarray(src_mesh.vertices, dtype=np.float64), np.asarray(src_mesh.faces)
     truth, truth_faces = np.asarray(truth_mesh.vertices, dtype=np.float64), np.asarray(truth_mesh.faces)
     rows: dict = {}
     ndp_lm = None
     for with_landmarks in (False, True):
         t0 = time.perf_counter()
-        reg = nonrigid.register(cactus / "cactus5.ply", scan, matcher="none", pruner="none",
+        reg = nonrigid.register(source, scan, matcher="none", pruner="none",
                                 landmarks=landmarks if with_landmarks else None, seed=config.get("seed", 0),
                                 device=config.get("device", "cpu"))
         total = time.perf_counter() - t0
@@ -151,8 +157,9 @@ def _cactus_case(name: str, cactus: Path, scan: np.ndarray, unseen: np.ndarray, 
                 r = rows[key]
                 print(f"template {name} {key}: surface {r['surface_mean_m'] * 1000:.3f} mm mean, error "
                       f"{r['error_mean_m'] * 1000:.2f} mm, flipped vs truth {r['flipped_vs_truth']}", flush=True)
-    for start_label, start in (("amberg(ndp+landmarks)", ndp_lm), ("amberg(source)", src)):
-        rows[start_label] = _amberg(start, faces, scan, landmarks, src, truth, truth_faces, unseen)
+    if amberg:
+        for start_label, start in (("amberg(ndp+landmarks)", ndp_lm), ("amberg(source)", src)):
+            rows[start_label] = _amberg(start, faces, scan, landmarks, src, truth, truth_faces, unseen)
     return rows
 
 
@@ -259,9 +266,24 @@ def bench_template(config: dict, repeats: int, testdata: Path, quiet: bool) -> d
         unseen = np.zeros(len(truth), dtype=bool) if view is None else ~facing
         rows = _cactus_case(name, cactus, scan, unseen, landmarks, config, quiet)
         cases[name] = {"scan_points": int(len(scan)), "unseen_vertices": int(unseen.sum()), "rows": rows}
+    # the refinement's defaults were chosen on cactus5 -> cactus13 (and AlienSoldier -> Ortiz): the same on pairs
+    # of other poses, those of the results page (benchmarks.results.CACTUS_POSE_PAIRS)
+    held_out = {}
+    for poses in HELD_OUT:
+        src_pose = trimesh.load(cactus / f"cactus{poses[0]}.ply", process=False)
+        tgt_pose = trimesh.load(cactus / f"cactus{poses[1]}.ply", process=False)
+        pose_idx = farthest_point_indices(np.asarray(src_pose.vertices), NUM_LANDMARKS)
+        pose_landmarks = np.c_[pose_idx, np.asarray(tgt_pose.vertices, dtype=np.float64)[pose_idx]]
+        unseen_none = np.zeros(len(tgt_pose.vertices), dtype=bool)
+        rows = _cactus_case(f"cactus{poses[0]}->{poses[1]}", cactus, scan_of(tgt_pose), unseen_none, pose_landmarks,
+                            config, quiet, poses, amberg=False)
+        tgt_v = np.asarray(tgt_pose.vertices)
+        held_out[f"cactus{poses[0]} -> cactus{poses[1]}"] = {
+            "target_extent_m": float(np.linalg.norm(tgt_v.max(0) - tgt_v.min(0))), "rows": rows}
     out = {
         "pair": "cactus5.ply -> scan of cactus13.ply", "noise_m": NOISE_M, "landmarks": idx.tolist(),
         "target_extent_m": extent, "cases": cases, "checks": _checks(cases["full"]["rows"], extent),
+        "held_out": held_out,
         "shape_transfer": _shape_transfer(Path(testdata), config), "scaling": _scaling(),
     }
     out["failed"] = [c["check"] for c in out["checks"] if not c["ok"]]

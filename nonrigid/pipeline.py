@@ -1,4 +1,4 @@
-"""The staged pipeline: load → match → prune → deform → interpolate → evaluate → export.
+"""The staged pipeline: load → match → prune → deform → interpolate → refine → evaluate → export.
 
 Stages are plain functions over typed values; :class:`Pipeline` calls them in order, times each
 one and keeps the matcher (which may hold network weights) across pairs.
@@ -9,6 +9,7 @@ optional ``--config`` file and ``--set dotted.key=value`` overrides::
     matcher: {name: none, ...options of that matcher}
     pruner: {name: consistency, ...options of that pruner}
     backend: {name: ndp, ...options of that back-end}
+    refine: {name: auto, ...options of that refiner}   # auto: arap for a mesh source, none for a cloud
     seed: 0
     device: cpu
     io: {max_points: 30000, gt: auto}

@@ -9,33 +9,39 @@ Refiners are plugins (entry-point group ``nonrigid.refiners``; ``Refiner(options
 ``refine(pair, warped) -> (vertices, diagnostics)``). Built-ins:
 
 - ``none``: the warped vertices unchanged.
-- ``arap`` (the default for mesh sources): as-rigid-as-possible non-rigid ICP. The energy over the warped
-  vertex positions p (V, 3), with the fitted warp p0 as the rest shape r (``rest: warped``) or the source
-  (``rest: source``), is::
+- ``arap`` (the default for mesh sources): as-rigid-as-possible non-rigid ICP. The energy over the vertex
+  positions p (V, 3), with the source (scaled to the warped mesh's area; ``rest: source``) or the fitted
+  deformation's mesh p0 (``rest: warped``) as the rest shape r, is::
 
-      E(p, R) = α Σ_i Σ_{j∈N(i)} ‖(p_i − p_j) − R_i (r_i − r_j)‖²           (ARAP, uniform edge weights)
-              + Σ_i w_i ‖p_i − q_i‖²                                        (data, gated)
-              + λ Σ_{i unmatched} ‖p_i − s_i‖²                               (stay: see below)
-              + β Σ_l ‖p_{s_l} − t_l‖²                                      (landmarks)
+      E(p, R) = α Σ_i Σ_{j∈N(i)} w_ij ‖(p_i − p_j) − R_i (r_i − r_j)‖²      (ARAP)
+              + Σ_i m_i ‖p_i − q_i‖²                                        (data, m_i ∈ {0, 1}: gated)
+              + λ Σ_{i unmatched} ‖p_i − s_i‖²                               (stay)
+              + Σ_l Σ_k β_lk ‖p_k − (p_k + t_l − p_{v_l})‖²                  (landmarks)
 
   minimised by alternation (Sorkine & Alexa 2007): per-vertex rotations R_i by SVD, then one sparse
   linear solve for p, for a few ICP iterations per stiffness of a decreasing schedule (Amberg et al. 2007:
   stiff first, so that the mesh moves as a whole, then softer, so that it follows the surface).
   The data target q_i is the point-to-plane foot of the current position on the tangent plane of the
   closest target point c_i with normal n_i, ``q_i = p_i + n_i n_iᵀ (c_i − p_i)``, blended with c_i by
-  ``point_to_point`` (so the data pull is along the normal only: vertices slide along the surface as the
-  regulariser wants). A correspondence counts (w_i > 0) only when it is nearer than ``max_distance``, its
-  normals agree within ``max_angle`` and c_i is not on the target's boundary (the rim of a partial scan);
-  w_i is the vertex's lumped area over the mean one. The stiffness α of a step is set from a smoothing
-  length ℓ (``schedule``, fractions of the warped mesh's bounding-box diagonal) so that it means the same at
-  any mesh resolution: α = V ℓ² / Σ_e |r_i − r_j|² (the data and the ARAP terms balance for a correction
-  that varies over ℓ). Everything is solved in coordinates divided by the bounding-box diagonal, so no
-  setting depends on units.
+  ``point_to_point`` (so the data pull is along the normal: vertices slide along the surface as the
+  regulariser wants). A correspondence counts only when it is nearer than ``max_distance``, its normals
+  agree within ``max_angle`` and c_i is neither on the target's rim nor passed by the vertex
+  (:func:`match_and_gate`). An unmatched vertex stays (s_i) where the fit put it while it never had a
+  match, else where the last iteration left it. Each landmark (vertex v_l, target t_l) moves a Gaussian
+  neighbourhood of σ = ℓ/2 by its remaining offset, with weight ``landmark_weight`` in all. The edge weights
+  w_ij = (mean edge / edge)² (``edge_weights: relative``) make relative changes of every edge cost alike, so
+  slivers do not turn over; triangles a solve turns over anyway lose the data terms of their corners and
+  the solve is repeated (``fold_repairs``). The stiffness α of a step is set from a smoothing length ℓ
+  (``schedule``, fractions of the warped mesh's bounding-box diagonal) so that it means the same at any mesh
+  resolution: α = V ℓ² / Σ_e w_e |r_i − r_j|² (the data and the ARAP terms balance for a correction that
+  varies over ℓ). Everything is solved in coordinates divided by the bounding-box diagonal, so no setting
+  depends on units.
 
-  The linear system (α L + W + λ + β) p = α b(R) + W q + λ p0 + β t has one V × V matrix (L the uniform
-  graph Laplacian) for the three coordinates; it is solved by Jacobi-preconditioned conjugate gradients
-  warm-started from the current positions, so one step costs a few hundred sparse products of size V (linear
-  in V; ``bench --only template`` times V = 40 962 and 163 842).
+  The linear system (α L_w + M + λ + β) p = α b(R) + M q + λ s + β t has one V × V matrix (L_w the weighted
+  graph Laplacian) for the three coordinates; it is solved by conjugate gradients warm-started from the
+  current positions, preconditioned by Jacobi plus a coarse space of ~8-vertex aggregates grown on the mesh
+  graph (:func:`graph_aggregates`, :func:`coarse_correction`), so a step costs tens to hundreds of sparse
+  products of size V (``bench --only template`` times V = 10 242, 40 962 and 163 842; docs/REFINE.md).
 
 Why not per-vertex affine transforms (Amberg's own regulariser): the 4V × 4V system with rank-one 4 × 4
 data blocks takes 24 s to factor with SuperLU (scipy's ``spsolve``) at V = 40 962, and conjugate gradients

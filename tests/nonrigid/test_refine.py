@@ -240,3 +240,22 @@ def test_run_refine_flag_and_options(tmp_path, sphere_pair):
     code = main(["run", "--source", str(a), "--target", str(b), "--matcher", "none", "--refine", "bogus",
                  "--quiet", "--out", str(tmp_path / "bad")])
     assert code == 2
+
+
+def test_refined_deformation_in_millimetres_saves_loads_and_reproduces(tmp_path, sphere_pair):
+    src, tgt = sphere_pair
+    src_mm, tgt_mm = src.copy(), tgt.copy()
+    src_mm.vertices = np.asarray(src.vertices) * 1000.0
+    tgt_mm.vertices = np.asarray(tgt.vertices) * 1000.0
+    reg = nonrigid.register(src_mm, tgt_mm, units="mm", **FAST)
+    metres = nonrigid.register(src, tgt, **FAST)
+    np.testing.assert_allclose(reg.warped_source / 1000.0, metres.warped_source, atol=1e-5)  # the same refinement
+    assert reg.diagnostics["mesh_quality"]["surface_distance"]["mean"] == pytest.approx(
+        metres.diagnostics["mesh_quality"]["surface_distance"]["mean"], rel=1e-3)  # in metres both
+    written = reg.save(tmp_path / "mm", preview=False)
+    src_mm.export(tmp_path / "source_mm.ply")
+    code = main(["warp", "--deformation", written["deformation"], "--input", str(tmp_path / "source_mm.ply"),
+                 "--output", str(tmp_path / "again.ply"), "--quiet"])
+    assert code == 0  # nonrigid warp of the source gives the refined mesh
+    again = np.asarray(trimesh.load(tmp_path / "again.ply", process=False).vertices)
+    np.testing.assert_allclose(again, reg.warped_source, atol=1e-3)  # within a micrometre, in millimetres
