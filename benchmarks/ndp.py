@@ -20,6 +20,7 @@ def bench_ndp(config: dict, repeats: int, testdata: Path, quiet: bool) -> dict:
     cfg = copy.deepcopy(config)
     cfg["matcher"] = {"name": "none"}
     cfg["backend"] = dict(cfg["backend"]) if cfg["backend"]["name"] == "ndp" else {"name": "ndp"}
+    cfg["refine"] = {"name": "none"}  # the back-end's own EPE: the mesh refinement after it is bench --only template
     pipeline = Pipeline(cfg)
     cactus = testdata / "cactus"
     if (cactus / "cactus5.ply").is_file():
