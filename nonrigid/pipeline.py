@@ -429,10 +429,22 @@ def _refiner_names(name: str) -> list[str]:
     return ["arap", "none"] if name == "auto" else [name]
 
 
+AUTO_REFINE_MAX_VERTICES = 200_000
+"""``refine.name=auto`` refines a mesh source up to this many vertices; above, it skips the stage with a
+warning (its neighbour queries made a 1.35 M-vertex run take over 20 minutes); ``--refine arap`` forces it."""
+
+
 def _resolve_refiner(name: str, pair: PointCloudPair) -> str:
     if name != "auto":
         return name
-    return "arap" if pair.src_mesh is not None and len(pair.src_mesh.faces) else "none"
+    if pair.src_mesh is None or not len(pair.src_mesh.faces):
+        return "none"
+    if pair.src.shape[0] > AUTO_REFINE_MAX_VERTICES:
+        warnings.warn(f"mesh refinement skipped: the source has {pair.src.shape[0]} vertices, more than the "
+                      f"{AUTO_REFINE_MAX_VERTICES} that refine=auto refines; pass --refine arap to refine anyway",
+                      stacklevel=2)
+        return "none"
+    return "arap"
 
 
 def _with_landmarks(corr: Optional[Correspondences], pair: PointCloudPair) -> Correspondences:

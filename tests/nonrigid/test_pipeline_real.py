@@ -65,7 +65,8 @@ def test_shape_transfer_alien_to_ortiz(testdata, tmp_path):
     before = chamfer_l1(np.asarray(src.vertices), np.asarray(tgt.vertices))
     after = chamfer_l1(np.asarray(warped.vertices), np.asarray(tgt.vertices))
     assert after < 0.25 * before, (before, after)
-    assert report["diagnostics"]["chamfer_after"] == pytest.approx(after, rel=1e-3)
+    # above 20 000 points a cloud's chamfer diagnostics are estimated on a seeded subset (nonrigid/pipeline.py)
+    assert report["diagnostics"]["chamfer_after"] == pytest.approx(after, rel=0.1)
 
 
 @pytest.mark.slow
