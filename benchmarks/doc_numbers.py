@@ -29,6 +29,8 @@ machine) and its iterations per level. Nothing here changes what the package com
 
 from __future__ import annotations
 
+import dataclasses
+
 import argparse
 import datetime
 import hashlib
@@ -178,7 +180,8 @@ def _kpconv_calls(model) -> dict:
 
     gen = torch.Generator().manual_seed(0)
     src, tgt = torch.rand(3000, 3, generator=gen), torch.rand(3000, 3, generator=gen)
-    model.cfg.backbone.neighbour_limits = calibrate_neighbour_limits([(src, tgt)], model.cfg.backbone)
+    model.cfg = dataclasses.replace(model.cfg, backbone=dataclasses.replace(
+        model.cfg.backbone, neighbour_limits=calibrate_neighbour_limits([(src, tgt)], model.cfg.backbone)))
     kp.kpconv = counted(originals[0], "kpconv_calls_per_forward")
     kp.kernel_influence = counted(originals[1], "influence_evaluations_per_forward")
     try:
@@ -227,7 +230,8 @@ def diffpcr_backbone(args) -> dict:
     gen = torch.Generator().manual_seed(0)
     src = src[cap_indices(len(src), cfg.backbone.max_points, gen)]
     tgt = tgt[cap_indices(len(tgt), cfg.backbone.max_points, gen)]
-    cfg.backbone.neighbour_limits = calibrate_neighbour_limits([(src, tgt)], cfg.backbone)
+    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
+        cfg.backbone, neighbour_limits=calibrate_neighbour_limits([(src, tgt)], cfg.backbone)))
     model = DiffPCR(cfg).eval()
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     build, wall, cpu = [], [], []

@@ -18,6 +18,8 @@ trained values. Neighbour limits absent from the config are calibrated on the pa
 
 from __future__ import annotations
 
+import dataclasses
+
 import statistics
 import time
 from pathlib import Path
@@ -149,7 +151,8 @@ def bench_matcher(config: dict, repeats: int, testdata: Path, quiet: bool) -> di
         note = "randomly initialised paper-preset model (timing does not depend on the trained values)"
     src, tgt, label = bench_pair(testdata)
     if model.cfg.backbone.neighbour_limits is None:
-        model.cfg.backbone.neighbour_limits = calibrate_neighbour_limits([(src, tgt)], model.cfg.backbone)
+        model.cfg = dataclasses.replace(model.cfg, backbone=dataclasses.replace(
+            model.cfg.backbone, neighbour_limits=calibrate_neighbour_limits([(src, tgt)], model.cfg.backbone)))
         note += f"; neighbour limits calibrated on this pair: {model.cfg.backbone.neighbour_limits}"
     result = time_model(model, src, tgt, max(1, int(repeats)))
     out = {

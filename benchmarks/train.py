@@ -24,6 +24,8 @@ split when it has no ``train``), else ``DATA/s4dm_train_small``; only the cloud 
 
 from __future__ import annotations
 
+import dataclasses
+
 import argparse
 import contextlib
 import json
@@ -189,11 +191,10 @@ def _small_setup(data: Path, seed: int = 0):
     from diffpcr.data import FourDMatchPairs
     from diffpcr.preprocess import calibrate_neighbour_limits
 
-    cfg = preset("small")
-    cfg.train.seed = int(seed)
+    cfg = preset("small", train={"seed": int(seed)})
     calib = FourDMatchPairs(data, cfg, augment=False, seed=cfg.train.seed)
-    cfg.backbone.neighbour_limits = calibrate_neighbour_limits(calib.clouds(), cfg.backbone)
-    return cfg
+    limits = calibrate_neighbour_limits(calib.clouds(), cfg.backbone)
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, neighbour_limits=limits))
 
 
 def _training_split(folder: Path) -> tuple[Path, str]:
@@ -326,9 +327,8 @@ def measure_loader(data: Path, steps: int = 6, rounds: int = 2, seed: int = 0) -
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(int(rounds)):
             for workers in (0, 1):
-                cfg = preset("small")
-                cfg.backbone.neighbour_limits = list(base.backbone.neighbour_limits)
-                cfg.train.cache_preprocessing = True
+                cfg = preset("small", backbone={"neighbour_limits": list(base.backbone.neighbour_limits)},
+                             train={"cache_preprocessing": True})
                 out = Path(tmp) / f"w{workers}_{r}"
                 train(cfg, TrainOptions(data=data, out=out, max_steps=int(steps) + 1, progress=False, threads=1,
                                         workers=workers, val_steps=0))

@@ -15,7 +15,7 @@ __all__ = [
 ]
 
 
-@dataclass
+@dataclass(frozen=True)
 class BackboneConfig:
     """KPConv-FPN backbone and its preprocessing (grid subsampling, radius neighbours)."""
 
@@ -89,7 +89,7 @@ def _lepard_layers() -> list[str]:
     return ["self", "cross", "positioning", "self", "cross"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class TransformerConfig:
     """The Lepard-style repositioning transformer and its matching heads (§R3–§R7)."""
 
@@ -119,7 +119,7 @@ class TransformerConfig:
     paper's separate W_P, W_Q and 1/√d."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class DenoiserConfig:
     """The denoising module g_θ (paper Algorithm 1; §R8)."""
 
@@ -153,7 +153,7 @@ class DenoiserConfig:
     (§R12 #2). False: separate W_Q, 1/√d, identity input transform in training and sampling."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class DiffusionConfig:
     """Forward process and training-time noising (§R9)."""
 
@@ -167,7 +167,7 @@ class DiffusionConfig:
     """Draw t ~ U{0..T−1} per batch element (paper, §R12 #12); False = one t for the whole batch (official)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class SamplerConfig:
     """Reverse (DDIM) sampling at inference (paper Algorithm 3; §R9, §R12 #3–#5)."""
 
@@ -184,7 +184,7 @@ class SamplerConfig:
     False: z = 0 at the last step and the output is the last Ê_0 (paper)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class CorrespondenceConfig:
     """Coarse correspondences from the final matrix (§R11, §R12 #5)."""
 
@@ -194,7 +194,7 @@ class CorrespondenceConfig:
     """Keep only entries that are both the row maximum and the column maximum."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class LossConfig:
     """Training losses (§R10, §R12 #11): L = w_M·L_M + w_W·L_W + w_S·L_simple."""
 
@@ -227,7 +227,7 @@ class LossConfig:
     """Distance floor of that IDW."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Optimisation (§R10)."""
 
@@ -281,7 +281,7 @@ _SECTIONS = {
 }
 
 
-@dataclass
+@dataclass(frozen=True)
 class DiffPCRConfig:
     """The whole matcher: one section per component, plus the name of the preset it came from."""
 
@@ -361,15 +361,13 @@ def with_compat_official(cfg: DiffPCRConfig) -> DiffPCRConfig:
     last step, sigmoid output with threshold 0.55, one t per batch, unsupervised positioning layers
     (§R12 #1, #2, #4, #5, #8, #9, #12)."""
     out = from_dict(to_dict(cfg) | {"preset": cfg.preset})
-    out.transformer.compat_official = True
-    out.denoiser.compat_official = True
-    out.denoiser.use_timestep = False
-    out.sampler.compat_official = True
-    out.sampler.eta = 1.0
-    out.diffusion.t_per_sample = False
-    out.loss.positioning_weight = 0.0
-    out.correspondence.threshold = 0.55  # applied to sigmoid(E_final) in compat mode
-    return out
+    replace = dataclasses.replace
+    return replace(out, transformer=replace(out.transformer, compat_official=True),
+                   denoiser=replace(out.denoiser, compat_official=True, use_timestep=False),
+                   sampler=replace(out.sampler, compat_official=True, eta=1.0),
+                   diffusion=replace(out.diffusion, t_per_sample=False),
+                   loss=replace(out.loss, positioning_weight=0.0),
+                   correspondence=replace(out.correspondence, threshold=0.55))  # sigmoid(E_final) in compat mode
 
 
 PRESETS: dict[str, dict] = {

@@ -100,7 +100,7 @@ class DiffPCRMatcher:
         if self.max_points < 1:
             raise InputError("matcher.max_points", f"must be >= 1, got {self.max_points}")
         # The sampler's compat flag changes what ``DiffPCR.sample`` returns; keep the model's config in step.
-        self.model.cfg.sampler = self.sampler
+        self.model.cfg = dataclasses.replace(self.model.cfg, sampler=self.sampler)
 
     def _check_sampler(self) -> None:
         s = self.sampler

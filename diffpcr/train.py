@@ -42,6 +42,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import os
@@ -310,11 +312,11 @@ def _run_config(cfg: Optional[DiffPCRConfig], opts: TrainOptions):
             differences = architecture_differences(cfg, init.config)
             if differences:
                 raise InputError("--init-weights", f"{opts.init_weights} is another network: {'; '.join(differences)}")
-            cfg.backbone.neighbour_limits = init.config.backbone.neighbour_limits
+            cfg = _with_limits(cfg, init.config.backbone.neighbour_limits)
     if opts.epochs is not None:
         if int(opts.epochs) < 1:
             raise InputError("--epochs", f"must be >= 1, got {opts.epochs}")
-        cfg.train.epochs = int(opts.epochs)
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=int(opts.epochs)))
     if opts.max_steps is not None and int(opts.max_steps) < 0:
         raise InputError("--max-steps", f"must be >= 0, got {opts.max_steps}")
     return cfg, ckpt, init
@@ -404,14 +406,20 @@ def _eval_settings(opts: TrainOptions, ckpt) -> EvalConfig:
     return build_dataclass(EvalConfig, saved or {}, "eval")
 
 
-def _calibrate_limits(cfg: DiffPCRConfig, train_root: Path, dist_info: DistInfo) -> None:
-    """Set ``backbone.neighbour_limits`` once, on rank 0, from the unaugmented training pairs in name order
-    (§R2), and share them with the other ranks."""
+def _with_limits(cfg: DiffPCRConfig, limits) -> DiffPCRConfig:
+    """``cfg`` with ``backbone.neighbour_limits`` set (configs are frozen)."""
+    limits = None if limits is None else [int(k) for k in limits]
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, neighbour_limits=limits))
+
+
+def _calibrate_limits(cfg: DiffPCRConfig, train_root: Path, dist_info: DistInfo) -> DiffPCRConfig:
+    """``cfg`` with ``backbone.neighbour_limits`` set once, on rank 0, from the unaugmented training pairs in name
+    order (§R2), and shared with the other ranks."""
     limits = None
     if dist_info.main:
         pairs = FourDMatchPairs(train_root, cfg, augment=False, seed=cfg.train.seed)
         limits = calibrate_neighbour_limits(pairs.clouds(), cfg.backbone)
-    cfg.backbone.neighbour_limits = [int(k) for k in _broadcast(limits, dist_info)]
+    return _with_limits(cfg, _broadcast(limits, dist_info))
 
 
 def build_training(cfg: DiffPCRConfig, device: torch.device):
@@ -651,14 +659,14 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     tc = cfg.train
 
     train_root = split_root(opts.data, "train")
+    if ckpt is None and cfg.backbone.neighbour_limits is None:
+        cfg = _calibrate_limits(cfg, train_root, dist_info)
     train_set = FourDMatchPairs(train_root, cfg, augment=True, seed=tc.seed,
                                 cache_preprocessing=tc.cache_preprocessing)
     val_root = _val_root(opts)
     val_set = FourDMatchPairs(val_root, cfg, augment=False, seed=tc.seed) if val_root is not None else None
     if dist_info.main:
         out.mkdir(parents=True, exist_ok=True)
-    if ckpt is None and cfg.backbone.neighbour_limits is None:
-        _calibrate_limits(cfg, train_root, dist_info)
 
     model, optimizer, scheduler = build_training(cfg, dist_info.device)
     if ckpt is not None:

@@ -15,8 +15,7 @@ def test_ablation_table_compares_two_checkpoints_on_filtered_test_pairs(tmp_path
     refs = select_test_pairs(data, 5)
     assert [r.name for r in refs] == ["shape/cam1_0001_cam2_0002.npz", "shape/cam1_0002_cam2_0003.npz"]
     assert len(select_test_pairs(data, 1)) == 1
-    cfg = tiny_config()
-    cfg.denoiser.use_timestep = False
+    cfg = tiny_config(denoiser={"use_timestep": False})
     with_t = save_checkpoint(tmp_path / "a.pt", tiny_model())
     without_t = save_checkpoint(tmp_path / "b.pt", tiny_model(cfg))
     out = tmp_path / "table.md"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import dataclasses
 import pytest
 import torch
 import yaml
@@ -86,7 +87,7 @@ def test_training_step_rejects_other_inputs():
 @pytest.mark.parametrize("name", ["paper", "small"])
 def test_every_preset_runs_two_training_steps_and_a_two_step_sampling(tmp_path, name):
     cfg = presets()[name]
-    cfg.backbone.neighbour_limits = [10, 12, 16, 20]
+    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, neighbour_limits=[10, 12, 16, 20]))
     folder = pair_folder(tmp_path, count=2, n=200)
     torch.manual_seed(0)
     model = DiffPCR(cfg)
@@ -304,7 +305,7 @@ def test_bad_checkpoints_raise_input_error(tmp_path):
 
 def test_architecture_differences_ignore_preprocessing_caps_and_sampler():
     a, b = tiny_config(), tiny_config(limits=(1, 2, 3, 4), sampler={"steps": 3})
-    b.backbone.max_points = 10
+    b = dataclasses.replace(b, backbone=dataclasses.replace(b.backbone, max_points=10))
     assert architecture_differences(a, b) == []
     c = tiny_config(backbone={"first_subsampling_dl": 0.01})
     assert architecture_differences(a, c) == ["backbone.first_subsampling_dl: 0.02 != 0.01"]
@@ -367,7 +368,8 @@ def test_overfitting_one_pair_drives_l_simple_down_and_reaches_high_ir(tmp_path)
                       denoiser={"rotary_voxel": paper.denoiser.rotary_voxel},
                       loss={"gt_match_radius": paper.loss.gt_match_radius})
     ds = FourDMatchPairs(tmp_path, cfg, augment=False)
-    cfg.backbone.neighbour_limits = calibrate_neighbour_limits(ds.clouds(), cfg.backbone)
+    cfg = dataclasses.replace(cfg, backbone=dataclasses.replace(
+        cfg.backbone, neighbour_limits=calibrate_neighbour_limits(ds.clouds(), cfg.backbone)))
     model = tiny_model(cfg)
     opt = build_optimizer(model, cfg.train)
     batch = collate([ds[0]], cfg.backbone)

@@ -5,6 +5,7 @@ unaugmented clouds)."""
 
 from __future__ import annotations
 
+import dataclasses
 import numpy as np
 import pytest
 import torch
@@ -48,8 +49,7 @@ def test_packed_sort_orders_as_lexsort_with_ties_and_dropped_entries():
 
 @pytest.mark.parametrize("subsample_input", [False, True])
 def test_assembled_batch_equals_build_batch(subsample_input):
-    cfg = tiny_config().backbone
-    cfg.subsample_input = subsample_input
+    cfg = dataclasses.replace(tiny_config().backbone, subsample_input=subsample_input)
     rng = np.random.default_rng(1)
     clouds = [torch.from_numpy(rng.normal(scale=0.3, size=(n, 3))).float() for n in (300, 260, 240, 280)]
     src, tgt = clouds[0::2], clouds[1::2]
