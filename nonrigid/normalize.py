@@ -153,17 +153,7 @@ class FramedDeformation(Deformation):
 
 
 def _build_inner(name: str, kwargs: dict) -> Deformation:
-    """An empty inner deformation of the class ``name`` (module:qualname), through load_deformation's checks."""
-    import importlib
+    """An empty inner deformation of the class ``name`` (module:qualname), resolved as load_deformation does."""
+    from .types import deformation_class
 
-    from .types import _deformation_packages
-
-    module_name, _, qualname = name.partition(":")
-    if module_name.split(".")[0] not in _deformation_packages():
-        raise ValueError(f"framed deformation names a class outside the installed back-ends: {name!r}")
-    obj = importlib.import_module(module_name)
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
-    if not (isinstance(obj, type) and issubclass(obj, Deformation)):
-        raise ValueError(f"{name!r} is not a Deformation")
-    return obj(**kwargs)
+    return deformation_class(name, "framed deformation")(**kwargs)

@@ -258,6 +258,24 @@ def _deformation_packages() -> set[str]:
     return packages
 
 
+def deformation_class(name: str, what: str = "saved deformation") -> type:
+    """The :class:`Deformation` subclass ``name`` (``module:qualname``) names, importing only from this project's
+    and the installed back-ends' packages; ValueError otherwise (``what`` starts the message)."""
+    module_name, _, qualname = name.partition(":")
+    if module_name.split(".")[0] not in _deformation_packages():
+        # importing an arbitrary module named by a file would run that module's code
+        raise ValueError(f"{what} names a class outside the installed back-ends: {name!r}")
+    try:
+        obj: Any = importlib.import_module(module_name)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ValueError(f"{what} names an unknown class {name!r}") from exc
+    if not (isinstance(obj, type) and issubclass(obj, Deformation)):
+        raise ValueError(f"{name!r} is not a Deformation")
+    return obj
+
+
 def load_deformation(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Deformation:
     """Rebuild a saved :class:`Deformation` without re-running the code that fitted it.
 
@@ -276,18 +294,8 @@ def load_deformation(path: str | os.PathLike, map_location: str | torch.device =
         raise ValueError(f"not a saved deformation ({type(exc).__name__}: {first[:160]})") from None
     if not isinstance(payload, dict) or "class" not in payload or "state_dict" not in payload:
         raise ValueError("not a saved deformation (missing 'class' or 'state_dict')")
-    module_name, _, qualname = str(payload["class"]).partition(":")
-    if module_name.split(".")[0] not in _deformation_packages():
-        # importing an arbitrary module named by a file would run that module's code
-        raise ValueError(f"saved deformation names a class outside the installed back-ends: {payload['class']!r}")
-    try:
-        obj: Any = importlib.import_module(module_name)
-        for part in qualname.split("."):
-            obj = getattr(obj, part)
-    except (ImportError, AttributeError, ValueError) as exc:
-        raise ValueError(f"saved deformation names an unknown class {payload['class']!r}") from exc
-    if not (isinstance(obj, type) and issubclass(obj, Deformation)):
-        raise ValueError(f"{payload['class']!r} is not a Deformation")
+    obj = deformation_class(str(payload["class"]), "saved deformation")
+    qualname = str(payload["class"]).partition(":")[2]
     state = payload["state_dict"]
     if isinstance(state, dict) and any(isinstance(v, torch.Tensor) and v.is_floating_point()
                                        and not bool(torch.isfinite(v).all()) for v in state.values()):
