@@ -29,11 +29,10 @@ LIMITS = {"units": 1.1, "pose": 1.5}
 
 
 def _rotation(axis, degrees: float) -> np.ndarray:
+    from nonrigid.ops.se3 import axis_angle_to_matrix
+
     a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    th = math.radians(degrees)
-    return np.eye(3) + math.sin(th) * k + (1 - math.cos(th)) * (k @ k)
+    return axis_angle_to_matrix(a / np.linalg.norm(a) * math.radians(degrees))
 
 
 def write_variant(src_path: Path, tgt_path: Path, folder: Path, factor: float, axis: Optional[str],
