@@ -46,6 +46,20 @@ def make_pair_npz(path: Path, n: int = 400, seed: int = 0, amplitude: float = 0.
                             correspondences=corr, metric_index=metric_index, s_overlap_rate=visible)
 
 
+def write_mesh_pair(folder: Path, subdivisions: int = 3, amplitude: float = 0.03) -> tuple[Path, Path]:
+    """Two meshes with one topology (index ground truth): an icosphere of radius 0.3 and a smooth bend of it,
+    written as ``folder/a.ply`` and ``folder/b.ply``."""
+    import trimesh
+
+    src = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.3)
+    verts = np.asarray(src.vertices)
+    tgt = trimesh.Trimesh(verts + amplitude * np.sin(4 * verts[:, [1, 2, 0]]), src.faces, process=False)
+    a, b = folder / "a.ply", folder / "b.ply"
+    src.export(a)
+    tgt.export(b)
+    return a, b
+
+
 def open3d_or_skip():
     """The open3d module, or skip the test with the reason (and the system package to install)."""
     import pytest

@@ -6,6 +6,7 @@ import trimesh
 
 from benchmarks.large_inputs import measure_run, run_command, subdivide_pair
 from nonrigid.bench import _all_benchmarks
+from tests.helpers import write_mesh_pair
 
 
 def test_subdivided_meshes_keep_vertex_for_vertex_correspondence():
@@ -27,16 +28,11 @@ def test_large_is_an_on_request_benchmark():
 
 
 def test_measure_run_reads_wall_rss_and_report(tmp_path):
-    src = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
-    verts = np.asarray(src.vertices)
-    tgt = trimesh.Trimesh(verts + 0.02 * np.sin(4 * verts[:, [1, 2, 0]]), src.faces, process=False)
-    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
-    src.export(a)
-    tgt.export(b)
+    a, b = write_mesh_pair(tmp_path, subdivisions=2, amplitude=0.02)
     config = tmp_path / "c.yaml"
     config.write_text("matcher: {name: none}\nbackend: {name: identity}\nexport: {preview: false}\n")
     out = tmp_path / "out"
     row = measure_run(run_command(a, b, out, config), out)
-    assert row["wall_s"] > 0 and row["peak_rss_mb"] > 10 and row["num_points"] == len(verts)
+    assert row["wall_s"] > 0 and row["peak_rss_mb"] > 10 and row["num_points"] == len(trimesh.load(a, process=False).vertices)
     assert row["EPE"] > 0
     assert 0.5 < row["total_over_wall"] <= 1.0 + 1e-6  # the report's total covers the process, start to report

@@ -9,18 +9,12 @@ import trimesh
 
 from nonrigid.cli import main
 from nonrigid.fsutil import LOCK_NAME
-from tests.helpers import make_pair_npz, run_cli
+from tests.helpers import make_pair_npz, run_cli, write_mesh_pair
 
 
 @pytest.fixture
 def meshes(tmp_path):
-    src = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
-    verts = np.asarray(src.vertices)
-    tgt = trimesh.Trimesh(verts + 0.03 * np.sin(4 * verts[:, [1, 2, 0]]), src.faces, process=False)
-    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
-    src.export(a)
-    tgt.export(b)
-    return a, b
+    return write_mesh_pair(tmp_path)
 
 
 def test_run_meshes_writes_every_artefact(tmp_path, meshes):

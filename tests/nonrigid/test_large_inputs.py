@@ -13,6 +13,7 @@ from nonrigid import progress
 from nonrigid.cli import main
 from nonrigid.metrics import chamfer_l1
 from nonrigid.pipeline import chamfer_diagnostics, warp_points
+from tests.helpers import write_mesh_pair
 
 STAGES = {"startup", "setup", "load", "match", "prune", "deform", "interpolate", "evaluate", "diagnostics",
           "export", "preview"}
@@ -20,13 +21,7 @@ STAGES = {"startup", "setup", "load", "match", "prune", "deform", "interpolate",
 
 @pytest.fixture
 def meshes(tmp_path):
-    src = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
-    verts = np.asarray(src.vertices)
-    tgt = trimesh.Trimesh(verts + 0.03 * np.sin(4 * verts[:, [1, 2, 0]]), src.faces, process=False)
-    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
-    src.export(a)
-    tgt.export(b)
-    return a, b
+    return write_mesh_pair(tmp_path)
 
 
 def _run_args(meshes, out, *extra):
