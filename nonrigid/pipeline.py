@@ -240,16 +240,17 @@ class Pipeline:
             result, _ = self._match_then_register(pair, seed, timings)
             result.diagnostics.update(frame["diagnostics"])
             return _with_mesh_quality(result, frame["metres_per_unit"])
-        from .normalize import move_target, scale_pair
+        from .normalize import move_target
 
-        inner = scale_pair(pair, frame["scale"])
+        inner = frame["scaled"]
         if frame["pose"] is not None:
             inner = move_target(inner, *frame["pose"])
         result = self._to_user_frame(pair, *self._match_then_register(inner, seed, timings), frame)
         return _with_mesh_quality(result, frame["metres_per_unit"])
 
     def _frame(self, pair: PointCloudPair, seed: int) -> tuple[dict, dict]:
-        """The normalise and rigid-init stages: ``({"scale", "metres_per_unit", "pose", "diagnostics"}, timings)``.
+        """The normalise and rigid-init stages: ``({"scale", "metres_per_unit", "pose", "scaled", "diagnostics"},
+        timings)``; ``scaled`` is the pair in the internal units (``pair`` itself when the scale is 1).
 
         ``pose`` is None or (R, t) with target ≈ R · source + t in the scaled frame (nonrigid/normalize.py,
         nonrigid/pose.py).
@@ -269,6 +270,7 @@ class Pipeline:
         pose, rigid_diag = rigid_init(scaled.src, scaled.tgt, rigid_cfg, seed=seed, method=method)
         timings["rigid_init"] = time.perf_counter() - t0
         frame = {"scale": units["scale"], "metres_per_unit": UNIT_SCALES[units["units"]], "pose": pose,
+                 "scaled": scaled,
                  "diagnostics": {"normalize": units, "rigid_init": rigid_diag}}
         return frame, timings
 
