@@ -210,21 +210,58 @@ def _single_threaded_children():
                 os.environ[k] = v
 
 
-def _remove_previous(out: Path) -> None:
-    """Delete the pair files a previous run listed in its manifest (and nothing else)."""
+def _previous_manifest(out: Path) -> Optional[dict]:
+    """The manifest a previous run wrote into ``out`` (None: none, unreadable or of another format)."""
     manifest = out / MANIFEST_NAME
     if not manifest.is_file():
-        return
+        return None
     try:
         old = json.loads(manifest.read_text())
     except (OSError, ValueError):
-        return
-    if not isinstance(old, dict) or old.get("format") != MANIFEST_FORMAT:
-        return
-    for row in old.get("pairs", []):
+        return None
+    return old if isinstance(old, dict) and old.get("format") == MANIFEST_FORMAT else None
+
+
+def _same_plan(old: dict, header: dict, specs: Sequence[ShapeSpec]) -> bool:
+    """Whether ``old`` (a previous manifest) planned the same dataset as this run: same preset, seed, n and
+    settings, and every shape it used planned into the same split from the same source."""
+    if any(old.get(key) != header[key] for key in ("preset", "seed", "n", "config")):
+        return False
+    planned = {s.name: (s.split, s.source) for s in specs}
+    return all(planned.get(row.get("name")) == (row.get("split"), row.get("source")) for row in old.get("shapes", []))
+
+
+def _remove_rows(out: Path, rows: Sequence[dict]) -> None:
+    """Delete the pair files ``rows`` (manifest rows) name under ``out`` (and nothing else)."""
+    for row in rows:
         path = out / str(row.get("path", ""))
         if path.suffix == ".npz" and path.is_file() and out.resolve() in path.resolve().parents:
             path.unlink()
+
+
+def _previous_rows(out: Path, header: dict, specs: Sequence[ShapeSpec],
+                   only_splits: Optional[Sequence[str]]) -> tuple[list[dict], Optional[list[str]]]:
+    """Clear what a previous run wrote into ``out`` before this one writes: (the previous manifest rows this run keeps,
+    the splits the merged manifest then holds: None for all).
+
+    A run of every split, or of a different dataset (another preset, seed, n, settings or shape plan), removes every
+    pair file the previous manifest lists, so that a smaller rerun leaves no stale pairs behind. A run of some splits
+    (``only_splits``) of the same dataset replaces only those splits' files and keeps the others' files and rows: a
+    ``--only-split train`` after ``--only-split val --only-split test`` adds the training pairs beside the evaluation
+    pairs instead of deleting them.
+    """
+    previous = _previous_manifest(out)
+    if previous is None:
+        return [], None if only_splits is None else sorted(only_splits)
+    old_rows = list(previous.get("pairs", [])) + list(previous.get("failed", []))
+    if only_splits is None or not _same_plan(previous, header, specs):
+        _remove_rows(out, old_rows)
+        return [], None if only_splits is None else sorted(only_splits)
+    writing = set(only_splits)
+    _remove_rows(out, [r for r in old_rows if r.get("split") in writing])
+    kept = [r for r in old_rows if r.get("split") not in writing]
+    held = set(previous.get("only_splits") or SPLITS) | writing
+    return kept, None if held >= set(SPLITS) else sorted(held)
 
 
 def generate(
@@ -248,7 +285,9 @@ def generate(
 
     Args:
         out: output folder (created). Pair files a previous run listed in its MANIFEST.json
-            are removed first, so a smaller rerun leaves no stale pairs behind.
+            are removed first, so a smaller rerun leaves no stale pairs behind; with ``only_splits`` and the same
+            dataset (preset, seed, n, settings) only those splits' files are replaced and the manifest keeps the
+            others' rows (:func:`_previous_rows`).
         n: number of pairs (>= 1).
         preset: ``4dmatch`` (overlap 45-92 %) or ``4dlomatch`` (15-45 %).
         seed: dataset seed; the same seed gives identical files for any ``workers``.
@@ -310,13 +349,16 @@ def generate(
             tasks.append(_Task(index, spec, rel, str(out), preset_obj.name, int(seed), config))
 
     out.mkdir(parents=True, exist_ok=True)
-    _remove_previous(out)
+    header = {"preset": preset_obj.name, "seed": int(seed), "n": n, "config": to_plain(config)}
+    kept, written = _previous_rows(out, header, specs, only_splits)
     rows = _run_all(tasks, workers, progress)
-    rows.sort(key=lambda r: r["index"])
+    failed_now = [r for r in rows if "error" in r]
+    if failed_now:
+        warnings.warn(f"{len(failed_now)} of {len(tasks)} pairs found no camera pose in the overlap range and were "
+                      "skipped")
+    rows = sorted(kept + rows, key=lambda r: r["index"])
     failed = [r for r in rows if "error" in r]
     done = [r for r in rows if "error" not in r]
-    if failed:
-        warnings.warn(f"{len(failed)} of {len(tasks)} pairs found no camera pose in the overlap range and were skipped")
     used = {r["shape"] for r in rows}
     manifest = {
         "format": MANIFEST_FORMAT,
@@ -324,10 +366,10 @@ def generate(
         "overlap_range": list(preset_obj.overlap),
         "seed": int(seed),
         "n": n,
-        "only_splits": None if only_splits is None else sorted(only_splits),
+        "only_splits": written,
         "splits": {name: [s.name for s in specs if s.split == name and s.name in used] for name in SPLITS},
         "shapes": [{"name": s.name, "split": s.split, "source": s.source} for s in specs if s.name in used],
-        "config": to_plain(config),
+        "config": header["config"],
         "pairs": done,
         "failed": failed,
     }

@@ -378,6 +378,32 @@ def test_user_meshes_and_rerun_removes_stale_pairs(tmp_path):
     assert len(list((tmp_path / "out").glob("*/*/*.npz"))) == 1
 
 
+def test_split_runs_add_up_to_the_full_run(small_sets, tmp_path):
+    """--only-split runs of one dataset keep each other's pairs (an --only-split train after val and test once
+    deleted the evaluation splits) and together equal the full run, files and manifest; another dataset replaces."""
+    root, full_rows, _ = small_sets
+    cfg = replace(FAST, pairs_per_shape=2)
+    out = tmp_path / "parts"
+    by_split = {r["split"] for r in full_rows}
+    first = sorted(by_split)[:1]
+    part = generate(out, 5, "4dmatch", seed=7, workers=1, progress=False, config=cfg, only_splits=first)
+    assert {r["split"] for r in part} == set(first)
+    rest = sorted(set(SPLITS) - set(first))
+    merged = generate(out, 5, "4dmatch", seed=7, workers=1, progress=False, config=cfg, only_splits=rest)
+    assert merged == full_rows
+    a, b = _arrays(root / "w1"), _arrays(out)
+    assert list(a) == list(b)
+    for name in a:
+        assert all(np.array_equal(a[name][key], b[name][key]) for key in a[name])
+    manifest = json.loads((out / "MANIFEST.json").read_text())
+    full = json.loads((root / "w1" / "MANIFEST.json").read_text())
+    assert manifest == full  # only_splits None again: every split is there
+    again = generate(out, 5, "4dmatch", seed=7, workers=1, progress=False, config=cfg, only_splits=first)
+    assert again == full_rows and len(list(out.glob("*/*/*.npz"))) == len(full_rows)  # a split rewritten in place
+    other = generate(out, 2, "4dmatch", seed=8, workers=1, progress=False, config=cfg, only_splits=["train"])
+    assert sorted(str(p.relative_to(out)) for p in out.glob("*/*/*.npz")) == sorted(r["path"] for r in other)
+
+
 def test_plan_shapes_counts():
     specs = plan_shapes(40, seed=0, pairs_per_shape=8, bundled=False)
     assert len(specs) == 5 and [s.creature for s in specs[:4]] == list(CREATURE_KINDS)
