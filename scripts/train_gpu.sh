@@ -21,6 +21,7 @@
 #   GPUS     processes/GPUs (default 1; >1 runs torchrun, batch 2 per GPU)
 #   WORKERS  loader workers per process (default 4, each with its own preprocessing cache)
 #   SAVE_EVERY  also write last.pt every N steps (default 200)
+#   DEVICE   cuda (default) or cpu: the same chain on a CPU machine (with OMP_NUM_THREADS set to the cores to use)
 #   EXPORT   1: replace diffpcr/weights/diffpcr_small.pt when RUN/best.pt validates better (default 0)
 set -euo pipefail
 
@@ -34,6 +35,7 @@ ROTATION_PROB=${ROTATION_PROB:-0.5}
 GPUS=${GPUS:-1}
 WORKERS=${WORKERS:-4}
 SAVE_EVERY=${SAVE_EVERY:-200}
+DEVICE=${DEVICE:-cuda}
 EXPORT=${EXPORT:-0}
 cd "$REPO"
 
@@ -70,7 +72,7 @@ if [ ! -d "$DATA/mix/val" ]; then  # every 4th pair of the two val splits: the 3
 fi
 
 # 2. Train: resume the run folder exactly, or continue the shipped weights with their schedule.
-common=(--epochs "$EPOCHS" --device cuda --workers "$WORKERS" --save-every "$SAVE_EVERY" --out "$RUN")
+common=(--epochs "$EPOCHS" --device "$DEVICE" --workers "$WORKERS" --save-every "$SAVE_EVERY" --out "$RUN")
 if [ -f "$RUN/last.pt" ]; then
   args=(--resume "$RUN/last.pt" "${common[@]}")
 else
