@@ -4,10 +4,11 @@ Pure functions over ``vertices: (V, 3) float`` and ``faces: (F, 3) int``; nothin
 holds state. Used by the refinement stage (:mod:`nonrigid.refine`) and by the pipeline's mesh-quality
 report (:func:`mesh_quality`, written to ``report.json`` and ``metrics.json``).
 
-Surface distances are exact point-to-triangle distances to a set of candidate triangles per query: the
-triangles whose centroids are among the ``k`` nearest and every triangle around the nearest vertex. On
-any mesh whose triangles are not extreme slivers that is the closest triangle; otherwise the value is an
-upper bound on the true distance.
+Surface distances are exact point-to-triangle distances to a set of candidate triangles per query: every
+triangle around the ``k`` nearest target vertices (only the triangles touching those vertices are indexed,
+so 20 000 queries against a 2.7 M-triangle mesh cost a vertex tree and a pass over the faces). On a mesh
+whose triangles are not much larger than the spacing of the vertices around them that includes the closest
+triangle; otherwise the value is an upper bound on the true distance.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ __all__ = [
     "folded_faces",
     "edge_distortion",
     "mesh_quality",
+    "cluster_mesh",
 ]
 
 
@@ -46,7 +48,13 @@ def _unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     pairs.sort(axis=1)
     n = int(faces.max()) + 1 if faces.size else 1
-    keys, counts = np.unique(pairs[:, 0] * n + pairs[:, 1], return_counts=True)
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    keys.sort()  # in place; np.unique(..., return_counts=True) took 8x as long as this sort on 8 M keys
+    if not keys.size:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    starts = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    counts = np.diff(np.r_[starts, keys.size])
+    keys = keys[starts]
     return np.stack([keys // n, keys % n], axis=1), counts
 
 
@@ -132,16 +140,25 @@ def closest_point_on_triangles(points: np.ndarray, a: np.ndarray, b: np.ndarray,
     return out
 
 
-def _vertex_faces(faces: np.ndarray, num_vertices: int) -> np.ndarray:
-    """(V, max valence) int64: the triangles around each vertex, padded with -1."""
-    flat = faces.reshape(-1)
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=num_vertices)
+def _faces_around(faces: np.ndarray, vertices: np.ndarray, num_vertices: int) -> np.ndarray:
+    """(len(vertices), max valence) int64: the triangles around each of ``vertices``, padded with -1. Only the
+    triangles touching those vertices are sorted, so the cost follows the query, not the mesh."""
+    vertices = np.asarray(vertices, dtype=np.int64).reshape(-1)
+    row_of = np.full(int(num_vertices), -1, dtype=np.int64)
+    row_of[vertices] = np.arange(len(vertices))
+    rows = row_of[faces]  # (F, 3)
+    touching = np.flatnonzero((rows >= 0).any(axis=1))
+    rows = rows[touching].reshape(-1)
+    owner = np.repeat(touching, 3)
+    keep = rows >= 0
+    rows, owner = rows[keep], owner[keep]
+    order = np.argsort(rows, kind="stable")
+    rows, owner = rows[order], owner[order]
+    counts = np.bincount(rows, minlength=len(vertices))
     width = max(1, int(counts.max()) if counts.size else 1)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rank = np.arange(flat.size) - np.repeat(starts, counts)
-    table = np.full((num_vertices, width), -1, dtype=np.int64)
-    table[flat[order], rank] = order // 3
+    table = np.full((len(vertices), width), -1, dtype=np.int64)
+    table[rows, np.arange(rows.size) - starts[rows]] = owner
     return table
 
 
@@ -153,20 +170,19 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
 
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     verts = np.asarray(target_vertices, dtype=np.float64).reshape(-1, 3)
-    vertex_tree = cKDTree(verts)
-    near_dist, near_vertex = vertex_tree.query(pts, k=1)
+    k = max(1, min(int(k), len(verts)))
+    # an unbalanced, non-compact tree: its query was 8x faster on a midpoint-subdivided 1.35 M-vertex mesh
+    near_dist, near_vertex = cKDTree(verts, balanced_tree=False, compact_nodes=False).query(pts, k=k)
+    near_dist = np.asarray(near_dist, dtype=np.float64).reshape(len(pts), k)[:, 0]
     if target_faces is None or len(target_faces) == 0:
-        return np.asarray(near_dist, dtype=np.float64)
+        return near_dist
     faces = np.asarray(target_faces, dtype=np.int64).reshape(-1, 3)
-    centroids = verts[faces].mean(axis=1)
-    k = min(int(k), len(faces))
-    _, near_faces = cKDTree(centroids).query(pts, k=k)
-    near_faces = np.asarray(near_faces, dtype=np.int64).reshape(len(pts), k)
-    around = _vertex_faces(faces, len(verts))[near_vertex]  # (P, valence)
-    candidates = np.concatenate([near_faces, around], axis=1)
+    near_vertex = np.asarray(near_vertex, dtype=np.int64).reshape(len(pts), k)
+    unique, inverse = np.unique(near_vertex, return_inverse=True)
+    around = _faces_around(faces, unique, len(verts))  # (U, valence)
     out = np.empty(len(pts))
     for start in range(0, len(pts), chunk):
-        cand = candidates[start:start + chunk]
+        cand = around[inverse.reshape(near_vertex.shape)[start:start + chunk]].reshape(min(chunk, len(pts) - start), -1)
         valid = cand >= 0
         tri = faces[np.where(valid, cand, 0)]  # (c, m, 3)
         q = np.repeat(pts[start:start + chunk], cand.shape[1], axis=0)
@@ -177,9 +193,15 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
     return np.minimum(out, near_dist)
 
 
-def closest_rotations(mats: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U Vᵀ of its SVD, the sign of the last singular
-    vector flipped where that would be a reflection."""
+def _threads() -> int:
+    """Threads for the GIL-free numpy work here: torch's intra-op setting (``OMP_NUM_THREADS``, ``torch.set_num_threads``),
+    so a user's limit holds."""
+    import torch
+
+    return max(1, int(torch.get_num_threads()))
+
+
+def _closest_rotations(mats: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(mats)
     rot = u @ vt
     flip = np.linalg.det(rot) < 0
@@ -187,6 +209,26 @@ def closest_rotations(mats: np.ndarray) -> np.ndarray:
         u[flip, :, 2] *= -1
         rot[flip] = u[flip] @ vt[flip]
     return rot
+
+
+ROTATION_CHUNK = 65_536
+"""Matrices per task when :func:`closest_rotations` spreads a batch over threads (numpy's SVD releases the GIL:
+1.35 M matrices took 3.1 s on one core and 1.4 s on two)."""
+
+
+def closest_rotations(mats: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U Vᵀ of its SVD, the sign of the last singular
+    vector flipped where that would be a reflection. Batches above ``2 · ROTATION_CHUNK`` are split over
+    :func:`_threads` threads."""
+    mats = np.asarray(mats, dtype=np.float64)
+    threads = _threads()
+    if threads == 1 or len(mats) < 2 * ROTATION_CHUNK:
+        return _closest_rotations(mats)
+    from concurrent.futures import ThreadPoolExecutor
+
+    pieces = [mats[start:start + ROTATION_CHUNK] for start in range(0, len(mats), ROTATION_CHUNK)]
+    with ThreadPoolExecutor(min(threads, len(pieces))) as pool:
+        return np.concatenate(list(pool.map(_closest_rotations, pieces)))
 
 
 def one_ring_rotations(rest: np.ndarray, current: np.ndarray, edges: np.ndarray,
@@ -197,44 +239,60 @@ def one_ring_rotations(rest: np.ndarray, current: np.ndarray, edges: np.ndarray,
     rest = np.asarray(rest, dtype=np.float64)
     current = np.asarray(current, dtype=np.float64)
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    e_rest = rest[edges[:, 0]] - rest[edges[:, 1]]
-    e_cur = current[edges[:, 0]] - current[edges[:, 1]]
-    outer = np.einsum("ei,ej->eij", e_cur, e_rest).reshape(-1, 9)  # the same for both directions of an edge
-    if weights is not None:
-        outer = outer * np.asarray(weights, dtype=np.float64)[:, None]
+    import scipy.sparse as sp
+
+    weights = None if weights is None else np.asarray(weights, dtype=np.float64)
     cov = np.zeros((len(rest), 9))
-    for col in range(9):
-        cov[:, col] = (np.bincount(edges[:, 0], weights=outer[:, col], minlength=len(rest))
-                       + np.bincount(edges[:, 1], weights=outer[:, col], minlength=len(rest)))
+    block = 1 << 18
+    for start in range(0, len(edges), block):  # blocks of edges: the (E, 9) outer products never exist at once
+        part = edges[start:start + block]
+        e_rest = rest[part[:, 0]] - rest[part[:, 1]]
+        e_cur = current[part[:, 0]] - current[part[:, 1]]
+        if weights is not None:
+            e_cur *= weights[start:start + block, None]
+        outer = (e_cur[:, :, None] * e_rest[:, None, :]).reshape(-1, 9)  # the same for both directions of an edge
+        # added to both vertices of its edge: the transpose of the (e, V) matrix whose row holds the edge's vertices
+        count = len(part)
+        incidence = sp.csr_matrix((np.ones(2 * count), part.reshape(-1), np.arange(0, 2 * count + 1, 2)),
+                                  shape=(count, len(rest))).T
+        cov += incidence @ outer
     return closest_rotations(cov.reshape(-1, 3, 3))
 
 
 def flipped_faces(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: np.ndarray,
-                  remove_rotation: bool = False) -> np.ndarray:
+                  remove_rotation: bool = False, normals: Optional[tuple] = None) -> np.ndarray:
     """(F,) bool: triangles whose warped normal points against their source normal (dot < 0); degenerate
     source or warped triangles count as not flipped. With ``remove_rotation`` the source is first turned by the
     rotation that best aligns it with the warped mesh as a whole (Kabsch), so that a change of pose is no flip;
-    a part that turned by more than 90° still counts (see :func:`folded_faces`)."""
+    a part that turned by more than 90° still counts (see :func:`folded_faces`). ``normals``: the source's and the
+    warped mesh's ``face_normals(..., unit=False)``, when the caller has them."""
     src = np.asarray(src_vertices, dtype=np.float64)
     warped = np.asarray(warped_vertices, dtype=np.float64)
-    before = face_normals(src, faces, unit=False)
+    before, after = normals if normals is not None else (face_normals(src, faces, unit=False),
+                                                         face_normals(warped, faces, unit=False))
     if remove_rotation:
         cov = (warped - warped.mean(0)).T @ (src - src.mean(0))
         before = before @ closest_rotations(cov[None])[0].T
-    after = face_normals(warped, faces, unit=False)
     return np.einsum("ij,ij->i", before, after) < 0
 
 
-def folded_faces(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def folded_faces(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: np.ndarray,
+                 edges: Optional[np.ndarray] = None, normals: Optional[tuple] = None) -> np.ndarray:
     """(F,) bool: triangles folded over by the warp: the warped normal points against the source normal turned by
     the local rotation of the triangle's corners (:func:`one_ring_rotations`, summed over the three), so that a
-    change of pose or an articulated part that turned by any angle is no fold, and an inverted triangle is."""
+    change of pose or an articulated part that turned by any angle is no fold, and an inverted triangle is.
+    ``edges``: the faces' :func:`mesh_edges`, ``normals`` the two meshes' face normals (as for
+    :func:`flipped_faces`), when the caller has them."""
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    rotations = one_ring_rotations(src_vertices, warped_vertices, mesh_edges(faces))
-    before = face_normals(src_vertices, faces, unit=False)
-    turned = np.einsum("fkij,fj->fi", rotations[faces], before)
-    after = face_normals(warped_vertices, faces, unit=False)
-    return np.einsum("ij,ij->i", turned, after) < 0
+    rotations = one_ring_rotations(src_vertices, warped_vertices, mesh_edges(faces) if edges is None else edges)
+    before, after = normals if normals is not None else (face_normals(src_vertices, faces, unit=False),
+                                                         face_normals(warped_vertices, faces, unit=False))
+    out = np.empty(len(faces), dtype=bool)
+    for start in range(0, len(faces), 1 << 18):  # (chunk, 3, 3) gathers instead of one (F, 3, 3, 3)
+        part = slice(start, start + (1 << 18))
+        turned = sum(np.einsum("fij,fj->fi", rotations[faces[part, k]], before[part]) for k in range(3))
+        out[part] = np.einsum("ij,ij->i", turned, after[part]) < 0
+    return out
 
 
 def edge_distortion(src_vertices: np.ndarray, warped_vertices: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -247,6 +305,58 @@ def edge_distortion(src_vertices: np.ndarray, warped_vertices: np.ndarray, edges
     after = np.linalg.norm(warped[edges[:, 0]] - warped[edges[:, 1]], axis=1)
     keep = before > 0
     return np.abs(after[keep] / before[keep] - 1.0)
+
+
+def _cluster_labels(vertices: np.ndarray, normals: np.ndarray, size: float) -> np.ndarray:
+    """(V,) int64 labels 0..C-1: the cell of a grid of spacing ``size`` each vertex is in, split by the dominant
+    axis and sign of its normal (the two sides of a part thinner than a cell stay apart)."""
+    cell = np.floor((vertices - vertices.min(axis=0)) / size).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    axis = np.abs(normals).argmax(axis=1)
+    side = axis * 2 + (normals[np.arange(len(normals)), axis] < 0)
+    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 6 + side
+    return np.unique(key, return_inverse=True)[1].reshape(-1).astype(np.int64)
+
+
+def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, max_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """A coarse proxy of a mesh by vertex clustering (Rossignac & Borrel 1993): (labels (V,) int64, the proxy vertex
+    of each vertex; proxy faces (F', 3) int64 over the labels).
+
+    Vertices are grouped by a uniform grid cell and the side their normal faces (:func:`_cluster_labels`); the cell
+    size starts from the mesh's area per wanted vertex and grows until at most ``max_vertices`` clusters remain. A
+    face whose corners fall in three different clusters becomes a proxy face (its orientation kept; repeats once).
+    The proxy vertices' positions are the caller's choice (e.g. the members' mean, ``np.bincount`` per axis). The
+    cost is a few passes over the vertices and faces.
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    max_vertices = max(4, int(max_vertices))
+    if len(v) <= max_vertices:
+        return np.arange(len(v), dtype=np.int64), f.copy()
+    cross = face_normals(v, f, unit=False)
+    normals = np.stack([np.bincount(f.reshape(-1), weights=np.repeat(cross[:, axis], 3), minlength=len(v))
+                        for axis in range(3)], axis=1)  # area-weighted, unnormalised: only the dominant axis matters
+    area = float(np.linalg.norm(cross, axis=1).sum() / 2.0)
+    extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    # a surface crosses about 1.5 area / size² cells of a grid, and the normal split adds a few: start there
+    size = np.sqrt(2.0 * area / max_vertices) if area > 0 else extent / np.cbrt(max_vertices)
+    size = max(size, 1e-12 * max(extent, 1e-300))
+    for _ in range(32):
+        labels = _cluster_labels(v, normals, size)
+        count = int(labels.max()) + 1
+        if count <= max_vertices:
+            break
+        size *= max(1.02, 1.01 * float(np.sqrt(count / max_vertices)))
+    corners = labels[f]
+    good = (corners[:, 0] != corners[:, 1]) & (corners[:, 1] != corners[:, 2]) & (corners[:, 0] != corners[:, 2])
+    corners = corners[good]
+    # one proxy face per set of three clusters, whichever order the first occurrence has
+    ordered = np.sort(corners, axis=1)
+    if count < 2 ** 20:  # one int64 key per face
+        _, first = np.unique((ordered[:, 0] * count + ordered[:, 1]) * count + ordered[:, 2], return_index=True)
+    else:
+        _, first = np.unique(ordered, axis=0, return_index=True)
+    return labels, corners[np.sort(first)]
 
 
 SURFACE_DISTANCE_POINTS = 20_000
@@ -282,8 +392,16 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
     measured = warped
     if max_points is not None and len(warped) > max_points:
         measured = warped[np.sort(np.random.default_rng(seed).choice(len(warped), int(max_points), replace=False))]
-    dist = surface_distance(measured, target_points, target_faces)
-    distortion = edge_distortion(src_vertices, warped, mesh_edges(faces))
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:  # the surface distance (GIL-free tree work) beside the edge and fold passes
+        pending = pool.submit(surface_distance, measured, target_points, target_faces)
+        edges = mesh_edges(faces)
+        distortion = edge_distortion(src_vertices, warped, edges)
+        normals = (face_normals(src_vertices, faces, unit=False), face_normals(warped, faces, unit=False))
+        folded = int(folded_faces(src_vertices, warped, faces, edges, normals).sum())
+        flipped = int(flipped_faces(src_vertices, warped, faces, remove_rotation=True, normals=normals).sum())
+        dist = pending.result()
     landmark_error = None
     num_landmarks = 0
     if landmark_src_idx is not None and len(landmark_src_idx):
@@ -301,8 +419,8 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
                              else "points", "sampled": int(len(measured))},
         "landmark_error": landmark_error,
         "num_landmarks": num_landmarks,
-        "flipped_faces": int(flipped_faces(src_vertices, warped, faces, remove_rotation=True).sum()),
-        "folded_faces": int(folded_faces(src_vertices, warped, faces).sum()),
+        "flipped_faces": flipped,
+        "folded_faces": folded,
         "num_faces": int(len(faces)),
         "edge_distortion": {"p50": pct(distortion, 50), "p90": pct(distortion, 90), "p99": pct(distortion, 99)},
     }

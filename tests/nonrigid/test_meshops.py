@@ -106,3 +106,76 @@ def test_landmark_error_and_normals_areas_boundary():
     assert not boundary_vertices(faces, len(verts)).any()
     open_faces = faces[2:]  # one side removed: its four corners are the border
     assert boundary_vertices(open_faces, len(verts)).sum() == 4
+
+
+def _bumpy_sphere(subdivisions: int = 3):
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    verts = np.asarray(sphere.vertices) * (1.0 + 0.1 * np.sin(5 * np.asarray(sphere.vertices)[:, :1]))
+    return verts, np.asarray(sphere.faces, dtype=np.int64)
+
+
+def test_surface_distance_equals_brute_force_over_every_triangle():
+    verts, faces = _bumpy_sphere()
+    rng = np.random.default_rng(0)
+    points = verts[rng.choice(len(verts), 200)] + rng.normal(scale=0.05, size=(200, 3))
+    brute = np.array([np.linalg.norm(closest_point_on_triangles(np.repeat(p[None], len(faces), 0), verts[faces[:, 0]],
+                                                               verts[faces[:, 1]], verts[faces[:, 2]]) - p,
+                                     axis=1).min() for p in points])
+    np.testing.assert_allclose(surface_distance(points, verts, faces), brute, atol=1e-12)
+
+
+def test_unique_edges_and_rotations_against_slow_twins(monkeypatch):
+    import torch
+
+    import nonrigid.meshops as meshops
+
+    verts, faces = _bumpy_sphere()
+    pairs = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(pairs, axis=0, return_counts=True)
+    edges, got_counts = meshops._unique_edges(faces)
+    assert np.array_equal(edges, unique) and np.array_equal(got_counts, counts)
+    # one-ring rotations: the sparse incidence sum against a per-vertex loop, then the closest rotation by SVD
+    rng = np.random.default_rng(1)
+    warped = verts + rng.normal(scale=0.02, size=verts.shape)
+    weights = rng.uniform(0.5, 2.0, len(edges))
+    got = meshops.one_ring_rotations(verts, warped, edges, weights)
+    for v in range(0, len(verts), 37):
+        cov = np.zeros((3, 3))
+        for (i, j), w in zip(edges, weights):
+            if v in (i, j):
+                cov += w * np.outer(warped[i] - warped[j], verts[i] - verts[j])
+        u, _, vt = np.linalg.svd(cov)
+        rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+        np.testing.assert_allclose(got[v], rot, atol=1e-10)
+    # the threaded batch equals the single call
+    mats = rng.normal(size=(1000, 3, 3))
+    single = meshops.closest_rotations(mats)
+    monkeypatch.setattr(meshops, "ROTATION_CHUNK", 64)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    np.testing.assert_array_equal(meshops.closest_rotations(mats), single)
+    assert np.allclose(np.linalg.det(single), 1.0)
+
+
+def test_cluster_mesh_keeps_orientation_and_the_two_sides_of_a_thin_sheet():
+    from nonrigid.meshops import cluster_mesh, face_normals
+
+    verts, faces = _bumpy_sphere(4)
+    labels, proxy_faces = cluster_mesh(verts, faces, 600)
+    count = labels.max() + 1
+    assert count <= 600 and set(np.unique(labels)) == set(range(count))
+    assert (proxy_faces[:, 0] != proxy_faces[:, 1]).all() and (proxy_faces[:, 1] != proxy_faces[:, 2]).all()
+    centres = np.stack([np.bincount(labels, weights=verts[:, a]) for a in range(3)], 1) / np.bincount(labels)[:, None]
+    normals = face_normals(centres, proxy_faces)
+    outward = np.einsum("ij,ij->i", normals, centres[proxy_faces].mean(1))
+    assert (outward > 0).mean() > 0.97  # the proxy of a sphere faces outwards like the sphere
+    # a sheet 1 mm thick (two parallel grids, opposite normals): no cluster holds vertices of both sides
+    n = 20
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    top = np.c_[u.ravel(), v.ravel(), np.full(n * n, 0.001)]
+    idx = np.arange(n * n).reshape(n, n)
+    quads = np.c_[idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()]
+    tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    sheet = np.concatenate([top, top * [1, 1, 0]])
+    sheet_faces = np.concatenate([tri, tri[:, ::-1] + n * n])  # the bottom faces down
+    labels, _ = cluster_mesh(sheet, sheet_faces, 100)
+    assert not set(labels[: n * n]) & set(labels[n * n:])
