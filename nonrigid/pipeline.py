@@ -431,20 +431,12 @@ def _refiner_names(name: str) -> list[str]:
     return ["arap", "none"] if name == "auto" else [name]
 
 
-AUTO_REFINE_MAX_VERTICES = 200_000
-"""``refine.name=auto`` refines a mesh source up to this many vertices; above, it skips the stage with a
-warning (its neighbour queries made a 1.35 M-vertex run take over 20 minutes); ``--refine arap`` forces it."""
-
-
 def _resolve_refiner(name: str, pair: PointCloudPair) -> str:
+    """``auto`` is ``arap`` for a mesh source (of any size: above ``refine.max_vertices`` it refines a proxy,
+    :func:`nonrigid.refine.refine_mesh`), ``none`` for a cloud."""
     if name != "auto":
         return name
     if pair.src_mesh is None or not len(pair.src_mesh.faces):
-        return "none"
-    if pair.src.shape[0] > AUTO_REFINE_MAX_VERTICES:
-        warnings.warn(f"mesh refinement skipped: the source has {pair.src.shape[0]} vertices, more than the "
-                      f"{AUTO_REFINE_MAX_VERTICES} that refine=auto refines; pass --refine arap to refine anyway",
-                      stacklevel=2)
         return "none"
     return "arap"
 

@@ -86,6 +86,7 @@ __all__ = [
     "coarse_correction",
     "pcg",
     "refine_arap",
+    "refine_mesh",
 ]
 
 
@@ -158,6 +159,18 @@ class ArapConfig:
     """Vertices per aggregate of the two-level preconditioner's coarse space; 0: Jacobi only."""
     cg_max_iterations: int = 2000
     """Conjugate-gradient iterations per solve at most."""
+    target_points_per_vertex: int = 8
+    """The target is matched through at most this many of its points per refined vertex (a seeded random subset,
+    :func:`target_surface`), and never fewer than ``min_target_points``; 0: every point. A 1.35 M-vertex target took
+    13 s of tree queries against 28 k proxy vertices; 8 points per vertex sample it at about a third of the vertices'
+    spacing."""
+    min_target_points: int = 50_000
+    """The least number of target points :attr:`target_points_per_vertex` keeps."""
+    max_vertices: int = 15_000
+    """A source mesh of more vertices is refined through a proxy of at most this many (vertex clustering,
+    :func:`nonrigid.meshops.cluster_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
+    cost then grows with the mesh only through linear passes. 0: always refine every vertex (about 1.2-2 s per
+    10 000 vertices on one core)."""
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -176,7 +189,8 @@ class ArapConfig:
         for name in ("max_distance", "tolerance", "cg_tolerance"):
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
-        for name in ("prior_weight", "landmark_weight", "min_length_edges", "coarse_size"):
+        for name in ("prior_weight", "landmark_weight", "min_length_edges", "coarse_size", "max_vertices",
+                     "target_points_per_vertex", "min_target_points"):
             if not getattr(self, name) >= 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         for name in ("iterations", "neighbours", "cg_max_iterations"):
@@ -205,7 +219,7 @@ class ArapRefiner:
             lm_pts = pair.landmarks.tgt_points.detach().cpu().double().numpy()
         warped_np = warped.detach().cpu().double().numpy()
         rest = None if self.cfg.rest == "warped" else pair.src.detach().cpu().double().numpy()
-        refined, diagnostics = refine_arap(rest, warped_np, faces, pair.tgt.detach().cpu().double().numpy(),
+        refined, diagnostics = refine_mesh(rest, warped_np, faces, pair.tgt.detach().cpu().double().numpy(),
                                            tgt_faces, lm_idx, lm_pts, self.cfg)
         diagnostics = {"refiner": "arap", **diagnostics, "config": asdict(self.cfg)}
         return torch.as_tensor(refined, dtype=warped.dtype, device=warped.device), diagnostics
@@ -274,32 +288,65 @@ def estimate_normals(points: np.ndarray, k: int = 16, boundary_ratio: float = 0.
 
 
 def target_surface(points: np.ndarray, faces: Optional[np.ndarray] = None, k: int = 16,
-                   boundary_ratio: float = 0.55, denoise: bool = True) -> TargetSurface:
+                   boundary_ratio: float = 0.55, denoise: bool = True,
+                   max_points: Optional[int] = None, seed: int = 0) -> TargetSurface:
     """The target to match: a mesh's vertices and triangle centroids with their normals and border, or a cloud's
-    (denoised) points with PCA normals and rim (:func:`estimate_normals`)."""
+    (denoised) points with PCA normals and rim (:func:`estimate_normals`).
+
+    ``max_points``: at most this many target points (None: all). A mesh with more than half as many vertices drops
+    its centroids and keeps at most ``max_points`` of its vertices (a seeded random subset), their normals and border
+    flags exact from the triangles around them; a cloud keeps a seeded random subset before its normals are
+    estimated. The subset follows the input's density."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+
+    def subset(count: int) -> Optional[np.ndarray]:
+        if max_points is None or count <= max_points:
+            return None
+        return np.sort(rng.choice(count, int(max_points), replace=False))
+
+    def tree_of(x: np.ndarray):
+        return cKDTree(x, balanced_tree=False, compact_nodes=False)  # faster to build, and to query on dense meshes
+
     if faces is not None and len(faces):
         faces = np.asarray(faces, dtype=np.int64)
-        cross = np.cross(pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]])
-        norm = np.linalg.norm(cross, axis=1, keepdims=True)
-        good = norm[:, 0] > 0
-        f_normals = cross[good] / norm[good]
-        on_border = boundary_vertices(faces, len(pts))
         used = np.zeros(len(pts), dtype=bool)
         used[faces.reshape(-1)] = True
-        all_points = np.concatenate([pts[used], pts[faces[good]].mean(axis=1)])
-        all_normals = np.concatenate([vertex_normals(pts, faces)[used], f_normals])
-        all_boundary = np.concatenate([on_border[used], on_border[faces[good]].any(axis=1)])
-        keep = np.linalg.norm(all_normals, axis=1) > 0
-        tree = cKDTree(all_points[keep])
-        return TargetSurface(all_points[keep], all_normals[keep], all_boundary[keep], _spacing(all_points[keep], tree),
-                             tree, "mesh")
-    normals, boundary, projected = estimate_normals(pts, k, boundary_ratio)
+        vertices = np.flatnonzero(used)
+        if max_points is not None and 2 * len(vertices) > max_points:  # no centroids; at most max_points vertices
+            pick = subset(len(vertices))
+            vertices = vertices if pick is None else vertices[pick]
+            chosen = np.zeros(len(pts), dtype=bool)
+            chosen[vertices] = True
+            # every triangle around a chosen vertex: its normal and its border edges are exact from these alone
+            local = faces[chosen[faces].any(axis=1)]
+            normals = vertex_normals(pts, local)[vertices]
+            on_border = boundary_vertices(local, len(pts))[vertices]
+            keep = np.linalg.norm(normals, axis=1) > 0
+            points, normals, on_border = pts[vertices][keep], normals[keep], on_border[keep]
+        else:
+            cross = np.cross(pts[faces[:, 1]] - pts[faces[:, 0]], pts[faces[:, 2]] - pts[faces[:, 0]])
+            norm = np.linalg.norm(cross, axis=1, keepdims=True)
+            good = norm[:, 0] > 0
+            border = boundary_vertices(faces, len(pts))
+            points = np.concatenate([pts[used], pts[faces[good]].mean(axis=1)])
+            normals = np.concatenate([vertex_normals(pts, faces)[used], cross[good] / norm[good]])
+            on_border = np.concatenate([border[used], border[faces[good]].any(axis=1)])
+            keep = np.flatnonzero(np.linalg.norm(normals, axis=1) > 0)
+            pick = subset(len(keep))
+            keep = keep if pick is None else keep[pick]
+            points, normals, on_border = points[keep], normals[keep], on_border[keep]
+        tree = tree_of(points)
+        return TargetSurface(points, normals, on_border, _spacing(points, tree), tree, "mesh")
+    pick = subset(len(pts))
+    if pick is not None:
+        pts = pts[pick]
+    normals, boundary, projected = estimate_normals(pts, k, boundary_ratio, tree_of(pts))
     if denoise:
         pts = projected
-    tree = cKDTree(pts)
+    tree = tree_of(pts)
     return TargetSurface(pts, normals, boundary, _spacing(pts, tree), tree, "cloud")
 
 
@@ -588,7 +635,9 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
         rest_area = float(vertex_areas(r, faces).sum())
         rest_scale = float(np.sqrt(vertex_areas(p0, faces).sum() / rest_area)) if rest_area > 0 else 1.0
         r = r * rest_scale
-    tgt = target_surface(norm(target_points), target_faces, cfg.neighbours, cfg.boundary_ratio, cfg.denoise)
+    tgt = target_surface(norm(target_points), target_faces, cfg.neighbours, cfg.boundary_ratio, cfg.denoise,
+                         max(cfg.target_points_per_vertex * len(p0), cfg.min_target_points)
+                         if cfg.target_points_per_vertex > 0 else None)
     tgt = _orient_target(tgt, p0, vertex_normals(p0, faces))
     edges = mesh_edges(faces)
     edge_weights = _edge_weights(r, edges, cfg.edge_weights)
@@ -597,7 +646,6 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     lm_idx = None if landmark_idx is None or not len(landmark_idx) else np.asarray(landmark_idx, dtype=np.int64)
     lm_pts = None if lm_idx is None else norm(landmark_points)
     patches = None if lm_idx is None else _landmark_patches(r, lm_idx, 2.0 * max(cfg.schedule))
-    degree = lap.diagonal()
     labels = graph_aggregates(lap, cfg.coarse_size) if cfg.coarse_size > 0 else None  # the preconditioner's
 
     p = p0.copy()
@@ -666,6 +714,60 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
         "max_displacement": float(np.linalg.norm(refined - warped, axis=1).max()),
         "seconds": time.perf_counter() - t0,
     }
+    return refined, diagnostics
+
+
+def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarray, target_points: np.ndarray,
+                target_faces: Optional[np.ndarray] = None, landmark_idx: Optional[np.ndarray] = None,
+                landmark_points: Optional[np.ndarray] = None,
+                cfg: Optional[ArapConfig] = None) -> tuple[np.ndarray, dict]:
+    """:func:`refine_arap` of every vertex, or, above ``cfg.max_vertices``, of a proxy mesh.
+
+    The proxy (:func:`nonrigid.meshops.cluster_mesh` of the rest mesh) has at its vertices the mean rest and warped
+    positions of their clusters; a landmark moves its cluster so that its own vertex would land. The refined proxy's
+    offsets (refined − warped) reach every vertex by inverse-distance weights over its 4 nearest proxy vertices in the
+    rest shape (the source; the warped mesh with ``rest: warped``), the blend :class:`RefinedDeformation` uses.
+    Same arguments and returns as :func:`refine_arap`; the diagnostics then have ``proxy`` {vertices, faces,
+    of_vertices, seconds} and the displacement figures of every vertex.
+    """
+    from .flow import idw_interpolate
+    from .meshops import cluster_mesh
+
+    cfg = cfg or ArapConfig()
+    warped = np.asarray(warped, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if cfg.max_vertices <= 0 or len(warped) <= cfg.max_vertices:
+        return refine_arap(rest, warped, faces, target_points, target_faces, landmark_idx, landmark_points, cfg)
+    t0 = time.perf_counter()
+    where = warped if rest is None else np.asarray(rest, dtype=np.float64)  # the space offsets are blended in
+    labels, proxy_faces = cluster_mesh(where, faces, cfg.max_vertices)
+    count = int(labels.max()) + 1
+    members = np.bincount(labels, minlength=count).astype(np.float64)
+
+    def mean(x: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(labels, weights=x[:, axis], minlength=count) for axis in range(3)], 1) / members[:, None]
+
+    proxy_warped = mean(warped)
+    proxy_rest = None if rest is None else mean(where)
+    lm_idx = lm_pts = None
+    if landmark_idx is not None and len(landmark_idx):
+        lm_src = np.asarray(landmark_idx, dtype=np.int64)
+        lm_idx = labels[lm_src]
+        lm_pts = np.asarray(landmark_points, dtype=np.float64) - (warped[lm_src] - proxy_warped[lm_idx])
+    build_seconds = time.perf_counter() - t0
+    refined_proxy, diagnostics = refine_arap(proxy_rest, proxy_warped, proxy_faces, target_points, target_faces,
+                                             lm_idx, lm_pts, cfg)
+    t0 = time.perf_counter()
+    anchors = proxy_warped if rest is None else proxy_rest
+    offsets = idw_interpolate(torch.from_numpy(where), torch.from_numpy(anchors),
+                              torch.from_numpy(refined_proxy - proxy_warped), k=4, radius=None, min_dist=1e-12).numpy()
+    refined = warped + offsets
+    displacement = np.linalg.norm(offsets, axis=1)
+    diagnostics.update(
+        proxy={"vertices": count, "faces": int(len(proxy_faces)), "of_vertices": int(len(warped)),
+               "seconds": build_seconds + time.perf_counter() - t0},
+        mean_displacement=float(displacement.mean()), max_displacement=float(displacement.max()),
+        seconds=diagnostics["seconds"] + build_seconds + time.perf_counter() - t0)
     return refined, diagnostics
 
 

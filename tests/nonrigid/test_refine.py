@@ -259,3 +259,57 @@ def test_refined_deformation_in_millimetres_saves_loads_and_reproduces(tmp_path,
     assert code == 0  # nonrigid warp of the source gives the refined mesh
     again = np.asarray(trimesh.load(tmp_path / "again.ply", process=False).vertices)
     np.testing.assert_allclose(again, reg.warped_source, atol=1e-3)  # within a micrometre, in millimetres
+
+
+def test_a_large_sphere_is_refined_through_a_proxy_onto_the_ellipsoid():
+    """refine_mesh above max_vertices: the proxy's offsets reach every vertex, which then lies near the surface."""
+    from nonrigid.refine import refine_mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=5)  # 10 242 vertices
+    verts, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    axes = np.array([1.08, 1.0, 0.94])
+    scan = trimesh.Trimesh(np.asarray(trimesh.creation.icosphere(subdivisions=6).vertices) * axes,
+                           trimesh.creation.icosphere(subdivisions=6).faces, process=False)
+    cfg = ArapConfig(max_vertices=2000)
+    refined, info = refine_mesh(verts, verts, faces, np.asarray(scan.vertices), np.asarray(scan.faces), cfg=cfg)
+    assert info["proxy"]["of_vertices"] == len(verts) and 500 < info["proxy"]["vertices"] <= 2000
+    assert info["num_vertices"] == info["proxy"]["vertices"]
+    before, after = _ellipsoid_distance(verts, axes), _ellipsoid_distance(refined, axes)
+    extent = np.linalg.norm(verts.max(0) - verts.min(0))
+    # every vertex moved by the interpolated offsets: 10x nearer than the start, within 2e-3 of the extent
+    assert after.mean() < 0.1 * before.mean() and after.mean() < 2e-3 * extent, (before.mean(), after.mean())
+    # at or below the bound it is refine_arap itself
+    exact, exact_info = refine_mesh(verts, verts, faces, np.asarray(scan.vertices), np.asarray(scan.faces),
+                                    cfg=ArapConfig(max_vertices=len(verts)))
+    assert "proxy" not in exact_info
+
+
+def test_a_proxy_landmark_moves_its_own_vertex():
+    from nonrigid.refine import refine_mesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=5)
+    verts, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    target = verts * 1.05
+    vertex = int(np.argmax(verts[:, 2]))
+    goal = target[vertex] + [0.03, 0.0, 0.0]
+    refined, _ = refine_mesh(verts, verts, faces, target, faces, np.array([vertex]), goal[None],
+                             cfg=ArapConfig(max_vertices=1500))
+    assert np.linalg.norm(refined[vertex] - goal) < 0.5 * np.linalg.norm(verts[vertex] - goal)
+
+
+def test_a_target_subset_keeps_the_whole_meshes_normals_and_border():
+    """target_surface(max_points): the chosen vertices' normals and border flags are those of the whole mesh."""
+    from nonrigid.meshops import boundary_vertices, vertex_normals
+
+    verts, faces = _grid(30, 1.0)
+    verts = verts + np.c_[np.zeros((len(verts), 2)), 0.1 * np.sin(3 * verts[:, 0])]
+    full_normals, full_border = vertex_normals(verts, faces), boundary_vertices(faces, len(verts))
+    sub = target_surface(verts, faces, max_points=300)
+    assert sub.kind == "mesh" and len(sub.points) == 300
+    index = {tuple(p): i for i, p in enumerate(verts)}
+    rows = np.array([index[tuple(p)] for p in sub.points])  # vertices only: no centroids in a subset
+    np.testing.assert_allclose(sub.normals, full_normals[rows], atol=1e-12)
+    assert np.array_equal(sub.boundary, full_border[rows])
+    assert len(target_surface(verts, faces).points) > len(verts)  # without a bound: vertices and centroids
+    cloud = target_surface(verts, max_points=200)
+    assert cloud.kind == "cloud" and len(cloud.points) == 200

@@ -1,11 +1,10 @@
-"""``refine=auto``: a mesh source is refined unless it is larger than the stage's bound."""
+"""``refine=auto``: a mesh source is refined, a large one through a proxy mesh."""
 
 import json
 
 import numpy as np
 import trimesh
 
-import nonrigid.pipeline as pipeline
 from nonrigid.cli import main
 
 
@@ -29,8 +28,12 @@ def test_auto_refines_a_small_mesh(tmp_path):
     assert _report(tmp_path, "small")["diagnostics"]["refine"]["name"] == "arap"
 
 
-def test_auto_skips_a_mesh_above_the_bound_and_says_so(tmp_path, monkeypatch):
-    monkeypatch.setattr(pipeline, "AUTO_REFINE_MAX_VERTICES", 100)
-    report = _report(tmp_path, "large")
-    assert report["diagnostics"]["refine"]["name"] == "none"
-    assert any("mesh refinement skipped" in w for w in report["diagnostics"]["warnings"])
+def test_auto_refines_a_mesh_above_the_bound_through_a_proxy(tmp_path):
+    a, b = _meshes(tmp_path)
+    out = tmp_path / "large"
+    assert main(["run", "--source", str(a), "--target", str(b), "--matcher", "none", "--set", "backend.levels=2",
+                 "--set", "backend.max_iters=20", "--set", "refine.max_vertices=60", "--out", str(out), "--quiet",
+                 "--no-preview"]) == 0
+    refine = json.loads((out / "report.json").read_text())["diagnostics"]["refine"]
+    assert refine["name"] == "arap" and refine["proxy"]["of_vertices"] == 162
+    assert 0 < refine["proxy"]["vertices"] <= 60 and refine["num_vertices"] == refine["proxy"]["vertices"]
