@@ -40,7 +40,7 @@ __all__ = ["render_preview", "plot_histogram", "check_offscreen_rendering", "DEF
 #: Fixed colour range of the error panel, so that previews of different runs compare by eye.
 DEFAULT_ERROR_RANGE_MM = (0.0, 50.0)
 #: Larger clouds and meshes are drawn reduced to this many vertices (a 1600 x 600 image has 960 000 pixels).
-PREVIEW_MAX_POINTS = 200_000
+PREVIEW_MAX_POINTS = 100_000
 
 SRC_COLOR = "#e8743b"  # orange: the source, before and after warping
 TGT_COLOR = "#3a7dc9"  # blue: the target
