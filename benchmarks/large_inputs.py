@@ -114,9 +114,14 @@ def measure_run(cmd: list[str], out: Path) -> dict:
     stages = {k: v for k, v in timings.items() if k not in ("total", "unaccounted")}
     stage_sum = float(sum(stages.values()))
     metrics = report.get("metrics") or {}
+    diagnostics = report["diagnostics"]
+    quality = diagnostics.get("mesh_quality") or {}
+    refine = diagnostics.get("refine") or {}
     return {"wall_s": wall, "peak_rss_mb": rss_mb, "rss_measured_with": rss_how, "EPE": metrics.get("EPE"),
-            "num_points": report["diagnostics"]["num_src_points"], "timings_s": timings, "stage_sum_s": stage_sum,
-            "stage_sum_over_wall": stage_sum / wall, "total_over_wall": (timings.get("total") or 0.0) / wall}
+            "num_points": diagnostics["num_src_points"], "timings_s": timings, "stage_sum_s": stage_sum,
+            "stage_sum_over_wall": stage_sum / wall, "total_over_wall": (timings.get("total") or 0.0) / wall,
+            "mesh_quality": {key: quality.get(key) for key in ("flipped_faces", "folded_faces", "num_faces")},
+            "refine": {"name": refine.get("name"), "proxy": refine.get("proxy")}}
 
 
 def _case(runs: list[dict], seeds: list[int], source: Path, target: Path) -> dict:

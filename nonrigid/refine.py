@@ -166,11 +166,13 @@ class ArapConfig:
     spacing."""
     min_target_points: int = 50_000
     """The least number of target points :attr:`target_points_per_vertex` keeps."""
-    max_vertices: int = 15_000
+    max_vertices: int = 50_000
     """A source mesh of more vertices is refined through a proxy of at most this many (vertex clustering,
     :func:`nonrigid.meshops.cluster_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
     cost then grows with the mesh only through linear passes. 0: always refine every vertex (about 1.2-2 s per
-    10 000 vertices on one core)."""
+    10 000 vertices on one core). A proxy costs precision: AlienSoldier (24 856 vertices) through a 15 000-vertex
+    proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (one session, `bench --only template`), hence a bound that refines
+    meshes of the usual template sizes whole."""
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:

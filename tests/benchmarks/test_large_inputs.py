@@ -36,3 +36,6 @@ def test_measure_run_reads_wall_rss_and_report(tmp_path):
     assert row["wall_s"] > 0 and row["peak_rss_mb"] > 10 and row["num_points"] == len(trimesh.load(a, process=False).vertices)
     assert row["EPE"] > 0
     assert 0.5 < row["total_over_wall"] <= 1.0 + 1e-6  # the report's total covers the process, start to report
+    faces = len(trimesh.load(a, process=False).faces)
+    assert row["mesh_quality"]["num_faces"] == faces and row["mesh_quality"]["flipped_faces"] >= 0
+    assert row["refine"]["name"] == "arap" and row["refine"]["proxy"] is None  # a small mesh is refined whole
