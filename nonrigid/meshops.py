@@ -211,7 +211,7 @@ def _closest_rotations(mats: np.ndarray) -> np.ndarray:
     return rot
 
 
-ROTATION_CHUNK = 65_536
+ROTATION_CHUNK = 16_384
 """Matrices per task when :func:`closest_rotations` spreads a batch over threads (numpy's SVD releases the GIL:
 1.35 M matrices took 3.1 s on one core and 1.4 s on two)."""
 
