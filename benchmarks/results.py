@@ -9,6 +9,9 @@ Found by ``nonrigid`` through the entry point ``[project.entry-points."nonrigid.
   truth (``nonrigid.convert.convert_meshes(..., views=True, preset="4dmatch", seed=i)``, the code behind
   ``nonrigid convert meshes --views``), rescaled so that the source's largest side is ``--cactus-extent`` metres.
 - ``moose``: the real 4DMatch moose depth pair (no ground truth: chamfer before / after and a picture).
+- ``template``: the template-fitting benchmark of the refine stage (``benchmarks.template.bench_template``: cactus5
+  onto scans of cactus13 with landmarks, held-out poses, AlienSoldier → Ortiz with pictures, trimesh's
+  ``nricp_amberg`` rows); not cached, about three minutes.
 
 Per section with ground truth, two tables:
 
@@ -76,7 +79,7 @@ __all__ = [
     "check_claims",
 ]
 
-SECTIONS = ("4dmatch", "4dlomatch", "cactus", "moose")
+SECTIONS = ("4dmatch", "4dlomatch", "cactus", "moose", "template")
 DEFAULT_STEPS = (1, 2, 3, 10, 20, 50, 100)
 REFERENCE_STEPS = 20
 """S of the paper's default sampler: the init / η / timestep-conditioning comparisons and the diffpcr+NDP row."""
@@ -268,7 +271,7 @@ class ResultsOptions:
             parts += ["--cactus-pairs", str(self.cactus_pairs)]
             if self.cactus_extent != CACTUS_EXTENT:
                 parts += ["--cactus-extent", f"{self.cactus_extent:g}"]
-        if self.testdata_given and any(s in sections for s in ("cactus", "moose")):
+        if self.testdata_given and any(s in sections for s in ("cactus", "moose", "template")):
             parts += ["--testdata", str(self.testdata)]
         if not every:
             parts += ["--sections", ",".join(sections)]
@@ -675,12 +678,15 @@ _TITLES = {
     "4dlomatch": "Synthetic 4DLoMatch-style test split (4DMatch-F)",
     "cactus": "Real: partial views of the cactus sequence (exact ground truth)",
     "moose": "Real: the 4DMatch moose depth pair (no ground truth)",
+    "template": "Real: template fitting and shape transfer (meshes, the refine stage)",
 }
 
 
 def _run_section(run: _Run, name: str) -> dict:
     section = {"name": name, "title": _TITLES[name], "command": run.opts.command((name,)),
                "weights_sha256": run.weights_sha[:12]}
+    if name == "template":
+        return _template_section(run, section)
     try:
         if name in ("4dmatch", "4dlomatch"):
             pairs, info = _synthetic_pairs(run, name)
@@ -720,6 +726,81 @@ def _run_section(run: _Run, name: str) -> dict:
     section["first_pair"] = {"name": pairs[0].name, "path": str(pairs[0].path), "digest": pairs[0].digest}
     section["measured"] = _measured(mrows + prows, run.device)
     return section
+
+
+def _template_section(run: _Run, section: dict) -> dict:
+    """The template-fitting benchmark (benchmarks/template.py: cactus5 onto scans of cactus13, held-out poses,
+    AlienSoldier -> Ortiz with its pictures, nricp_amberg rows), run whole (no row cache: about 3 minutes)."""
+    from .template import bench_template
+
+    result = bench_template(run.opts.config, 1, run.opts.testdata, run.opts.quiet, figure_dir=run.opts.out / "img")
+    if result.get("skipped"):
+        section.update(status="skipped", reason=result["skipped"])
+        return section
+    section.update(status="ok", template=result, measured=_measured([{"measured": _stamp(), "status": "ok"}],
+                                                                    run.device))
+    return section
+
+
+def _template_lines(result: dict) -> list[str]:
+    """The template section's tables (mm) and pictures from ``bench_template``'s dict."""
+    def mm(x: Optional[float], digits: int = 2) -> str:
+        return "—" if x is None else f"{x * 1e3:.{digits}f}"
+
+    labels = {"ndp": "NDP", "ndp+refine": "NDP + refine", "ndp+landmarks": "NDP + landmarks",
+              "ndp+landmarks+refine": "NDP + landmarks + refine (the defaults with `--landmarks`)",
+              "amberg(ndp+landmarks)": "trimesh `nricp_amberg` from NDP + landmarks",
+              "amberg(source)": "trimesh `nricp_amberg` from the source"}
+    lines = [f"cactus5 (5261 vertices) fitted with 10 landmarks to a scan of cactus13 ({result['noise_m'] * 1e3:g} mm "
+             "noise, no shared topology): the full surface and one depth view (`nonrigid bench --only template`, "
+             "docs/REFINE.md). All runs `--matcher none --pruner none`; surface distance to the true cactus13 surface "
+             "(seen vertices on the partial scan), per-vertex error against the index ground truth, *flipped*: "
+             "triangles facing against the same triangle of cactus13.", ""]
+    for case, title in (("full", "Full scan"), ("partial", "Partial scan (one view; error seen / unseen)")):
+        rows = result["cases"][case]["rows"]
+        lines += [f"**{title}** (target extent {result['target_extent_m']:.3f} m):", "",
+                  "| row | surface mean / max (mm) | per-vertex error (mm) | landmark error (mm) | flipped | "
+                  "refine s |", "|---|---|---|---|---|---|"]
+        for key, r in rows.items():
+            error = mm(r["error_mean_m"]) if case == "full" else f"{mm(r['error_seen_m'], 1)} / {mm(r['error_unseen_m'], 1)}"
+            rs = "—" if r.get("refine_seconds") is None else f"{r['refine_seconds']:.1f}"
+            lines.append(f"| {labels.get(key, key)} | {mm(r['surface_mean_m'], 3)} / {mm(r['surface_max_m'])} | {error} | "
+                         f"{mm(r['landmark_error_m'])} | {r['flipped_vs_truth']} | {rs} |")
+        lines.append("")
+    lines += ["Checks (full scan, the defaults with landmarks): " + "; ".join(
+        f"{c['check']}: {'yes' if c['ok'] else 'no'}" for c in result["checks"]) + ".", ""]
+    held = result.get("held_out") or {}
+    if held:
+        lines += ["**Held-out poses** (full scans; the refinement's defaults were chosen on cactus5 → cactus13 and "
+                  "AlienSoldier → Ortiz):", "", "| pair | row | surface mean / max (mm) | per-vertex error (mm) | "
+                  "flipped |", "|---|---|---|---|---|"]
+        for pair, v in held.items():
+            for i, (key, r) in enumerate(v["rows"].items()):
+                lines.append(f"| {pair if i == 0 else ''} | {labels.get(key, key)} | {mm(r['surface_mean_m'], 3)} / "
+                             f"{mm(r['surface_max_m'])} | {mm(r['error_mean_m'])} | {r['flipped_vs_truth']} |")
+        lines.append("")
+    st = result.get("shape_transfer") or {}
+    if st.get("skipped"):
+        lines += [f"Shape transfer skipped: {st['skipped']}.", ""]
+    elif st:
+        lines += [f"**Shape transfer** {st['pair']} ({st['vertices']} vertices; no ground truth: distances to Ortiz's "
+                  "surface on the mesh-quality report's seeded subset of 20 000 vertices):", "",
+                  "| row | surface mean / p50 / p90 / max (mm) | flipped / folded faces | edge distortion p99 |",
+                  "|---|---|---|---|"]
+        for key in ("ndp", "ndp+refine"):
+            r = st[key]
+            lines.append(f"| {labels[key]} | {mm(r['surface_mean_m'], 1)} / {mm(r['surface_p50_m'], 1)} / "
+                         f"{mm(r['surface_p90_m'], 1)} / {mm(r['surface_max_m'], 0)} | {r['flipped_faces']} / "
+                         f"{r['folded_faces']} | {r['edge_distortion_p99']:.2f} |")
+        lines += ["", f"The refine stage took {st['refine_seconds']:.1f} s of the {st['seconds']:.1f} s run.", ""]
+        figures = st.get("figures") or {}
+        if figures.get("skipped"):
+            lines += [f"Pictures skipped: {figures['skipped']}.", ""]
+        for key, caption in (("ndp", "before / NDP / surface distance"),
+                             ("ndp+refine", "before / NDP + refine / surface distance")):
+            if key in figures:
+                lines += [f"![AlienSoldier → Ortiz, {caption}](img/{figures[key]})", ""]
+    return lines
 
 
 def _moose_preview(run: _Run, src: PairSource, rows: list[dict]) -> dict:
@@ -926,6 +1007,10 @@ def check_claims(results: dict) -> list[str]:
         lines += _pipeline_claims(sections, name, "AccR", ">", "%", 2)
     if (sections.get("moose") or {}).get("status") == "ok":
         lines += _pipeline_claims(sections, "moose", "chamfer_after", "<", "m", 4, label="chamfer after")
+    template = (sections.get("template") or {})
+    if template.get("status") == "ok":
+        lines += [f"template fitting, {c['check']}: {'yes' if c['ok'] else 'no'}"
+                  for c in template["template"].get("checks", [])]
     return lines
 
 
@@ -1093,6 +1178,13 @@ def render_page(results: dict) -> str:
             if section.get("command"):
                 lines += ["```bash", section["command"], "```", ""]
             continue
+        if name == "template":
+            m = section.get("measured") or {}
+            lines += ["This section:", "", "```bash", section["command"], "```", "",
+                      f"Measured {m.get('first')} ({'; '.join(m.get('cpus') or ['?'])}; torch threads "
+                      f"{', '.join(str(t) for t in m.get('torch_threads') or []) or '?'}).", ""]
+            lines += _template_lines(section["template"])
+            continue
         lines += ["This section:", "", "```bash", section["command"], "```", "", _selection_text(name, section), ""]
         commands = section.get("selection", {}).get("commands")
         if commands:
@@ -1137,7 +1229,7 @@ def render_page(results: dict) -> str:
     lines += ["## Plots", ""]
     figures = results.get("figures", {})
     steps = figures.get("steps", {})
-    lines += ([f"IR and NFMR against the number of reverse steps (Gaussian start, η = 0; oneshot at 0):", "",
+    lines += (["IR and NFMR against the number of reverse steps (Gaussian start, η = 0; oneshot at 0):", "",
                f"![metric vs steps]({steps['file']})", ""] if steps.get("status") == "ok"
               else [f"Metric-vs-steps plot skipped: {steps.get('reason', 'not made')}.", ""])
     sampling = figures.get("sampling_steps", {})

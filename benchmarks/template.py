@@ -194,7 +194,32 @@ def _checks(rows: dict, extent: float) -> list[dict]:
     ]
 
 
-def _shape_transfer(testdata: Path, config: dict) -> dict:
+SHAPE_TRANSFER_FIGURES = {"ndp": "template_shape_transfer_ndp.png", "ndp+refine": "template_shape_transfer_refine.png"}
+"""Pictures of AlienSoldier -> Ortiz that ``bench_template(..., figure_dir=D)`` writes into D: before / after / surface
+distance of NDP alone and of NDP + refinement."""
+
+
+def _shape_transfer_figures(folder: Path, src, tgt, warped: dict, quality: dict) -> dict:
+    """Render :data:`SHAPE_TRANSFER_FIGURES` into ``folder``: {label: file name} (a line why, where rendering fails)."""
+    from nonrigid.meshops import surface_distance
+    from nonrigid.viz import render_preview
+
+    out = {}
+    for label, name in SHAPE_TRANSFER_FIGURES.items():
+        dist = surface_distance(warped[label], np.asarray(tgt.vertices), np.asarray(tgt.faces))
+        title = (f"AlienSoldier -> Ortiz, {'NDP + refine' if label == 'ndp+refine' else 'NDP'}; "
+                 f"mean {quality[label]['surface_mean_m'] * 1e3:.1f} mm")
+        try:
+            render_preview(Path(folder) / name, np.asarray(src.vertices), np.asarray(tgt.vertices), warped[label],
+                           np.asarray(src.faces), np.asarray(tgt.faces), errors=dist, title=title,
+                           error_range_mm=(0.0, 20.0))
+        except RuntimeError as exc:  # no off-screen OpenGL here
+            return {"skipped": f"no off-screen rendering ({exc})"}
+        out[label] = name
+    return out
+
+
+def _shape_transfer(testdata: Path, config: dict, figure_dir: Optional[Path] = None) -> dict:
     import trimesh
 
     import nonrigid
@@ -211,7 +236,8 @@ def _shape_transfer(testdata: Path, config: dict) -> dict:
     total = time.perf_counter() - t0
     out = {"pair": "AlienSoldier.ply -> Ortiz.ply", "vertices": int(len(src.vertices)),
            "refine_seconds": reg.timings.get("refine"), "seconds": total}
-    for label, warped in (("ndp", unrefined(reg)), ("ndp+refine", reg.warped_source.astype(np.float64))):
+    warped_by = {"ndp": unrefined(reg), "ndp+refine": reg.warped_source.astype(np.float64)}
+    for label, warped in warped_by.items():
         q = mesh_quality(np.asarray(src.vertices), warped, np.asarray(src.faces), np.asarray(tgt.vertices),
                          np.asarray(tgt.faces))
         out[label] = {"surface_mean_m": q["surface_distance"]["mean"], "surface_p50_m": q["surface_distance"]["p50"],
@@ -219,6 +245,8 @@ def _shape_transfer(testdata: Path, config: dict) -> dict:
                       "flipped_faces": q["flipped_faces"], "folded_faces": q["folded_faces"],
                       "edge_distortion_p99": q["edge_distortion"]["p99"]}
     out["refine"] = {k: reg.diagnostics["refine"].get(k) for k in ("matched", "dropped", "frozen", "folds_left")}
+    if figure_dir is not None:
+        out["figures"] = _shape_transfer_figures(figure_dir, src, tgt, warped_by, out)
     return out
 
 
@@ -244,8 +272,9 @@ def _scaling() -> list[dict]:
     return rows
 
 
-def bench_template(config: dict, repeats: int, testdata: Path, quiet: bool) -> dict:
-    """The rows of the module docstring; ``repeats`` is ignored (each case runs once: NDP is the slow part)."""
+def bench_template(config: dict, repeats: int, testdata: Path, quiet: bool, figure_dir: Optional[Path] = None) -> dict:
+    """The rows of the module docstring; ``repeats`` is ignored (each case runs once: NDP is the slow part).
+    ``figure_dir``: also render the shape-transfer pictures there (:data:`SHAPE_TRANSFER_FIGURES`; the results page)."""
     import trimesh
 
     cactus = Path(testdata) / "cactus"
@@ -284,7 +313,7 @@ def bench_template(config: dict, repeats: int, testdata: Path, quiet: bool) -> d
         "pair": "cactus5.ply -> scan of cactus13.ply", "noise_m": NOISE_M, "landmarks": idx.tolist(),
         "target_extent_m": extent, "cases": cases, "checks": _checks(cases["full"]["rows"], extent),
         "held_out": held_out,
-        "shape_transfer": _shape_transfer(Path(testdata), config), "scaling": _scaling(),
+        "shape_transfer": _shape_transfer(Path(testdata), config, figure_dir), "scaling": _scaling(),
     }
     out["failed"] = [c["check"] for c in out["checks"] if not c["ok"]]
     return out

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from diffpcr.model import save_checkpoint
-from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, cactus_pose_pairs, check_claims, matcher_settings,
-                             render_page)
+from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs, check_claims,
+                                matcher_settings, render_page)
 from diffpcr.train import matcher_metrics
 from nonrigid.cli import main
 from nonrigid.errors import InputError
@@ -331,5 +331,27 @@ def test_render_page_is_pure_and_says_when_nothing_ran():
                "weights": {"path": "w.pt", "sha256": "abc"}, "ablation_weights": None, "seed": 0,
                "command": "nonrigid bench --results", "sections": {}, "figures": {}, "claims": []}
     text = render_page(results)
-    assert text.count("Skipped: not run.") == 4 and "No claim could be checked" in text
+    assert text.count("Skipped: not run.") == len(SECTIONS) and "No claim could be checked" in text
     assert "the timestep-conditioning row is not measured" in text
+
+
+def test_the_template_section_renders_the_benchs_tables_pictures_and_checks():
+    """The template section from a real ``bench --only template`` result (docs/refine_bench.json)."""
+    from pathlib import Path
+
+    bench = json.loads((Path(__file__).resolve().parents[2] / "docs" / "refine_bench.json").read_text())["template"]
+    bench["shape_transfer"]["figures"] = {"ndp": "a.png", "ndp+refine": "b.png"}
+    section = {"status": "ok", "title": "Template", "command": "nonrigid bench --results --sections template",
+               "template": bench, "measured": {"first": "d", "cpus": ["c"], "torch_threads": [2]}}
+    results = {"machine": {"date": "d", "cpu": "c", "cpu_count": 2, "torch_threads": 2, "device": "cpu",
+                           "torch": torch.__version__},
+               "weights": {"path": "w.pt", "sha256": "abc"}, "ablation_weights": None, "seed": 0,
+               "command": "nonrigid bench --results", "sections": {"template": section}, "figures": {}}
+    results["claims"] = check_claims(results)
+    text = render_page(results)
+    best = bench["cases"]["full"]["rows"]["ndp+landmarks+refine"]
+    assert f"{best['surface_mean_m'] * 1e3:.3f} / {best['surface_max_m'] * 1e3:.2f}" in text
+    assert "trimesh `nricp_amberg` from NDP + landmarks" in text and "![AlienSoldier → Ortiz" in text
+    assert "(img/a.png)" in text and "(img/b.png)" in text
+    assert all(any(c["check"] in claim for claim in results["claims"]) for c in bench["checks"])
+    assert text.count("Skipped: not run.") == len(SECTIONS) - 1
