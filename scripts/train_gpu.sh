@@ -22,6 +22,12 @@
 #   WORKERS  loader workers per process (default 4, each with its own preprocessing cache)
 #   SAVE_EVERY  also write last.pt every N steps (default 200)
 #   DEVICE   cuda (default) or cpu: the same chain on a CPU machine (with OMP_NUM_THREADS set to the cores to use)
+#   N_4DMATCH, N_4DLOMATCH  pairs of the two synthetic datasets (default 1000 and 400, the model card's; smaller
+#            values make a toy run, tests/diffpcr/test_train_script.py)
+#   MAX_STEPS, VAL_LIMIT  optional: stop at this step of the lineage (the shipped weights are at 2232); validate
+#            on at most this many pairs
+#   CURVE    the learning-curve JSON appended to (default diffpcr/weights/diffpcr_small_curve.json; its .png beside)
+#   WEIGHTS_OUT  the file EXPORT=1 replaces (default diffpcr/weights/diffpcr_small.pt)
 #   EXPORT   1: replace diffpcr/weights/diffpcr_small.pt when RUN/best.pt validates better (default 0)
 set -euo pipefail
 
@@ -36,6 +42,12 @@ GPUS=${GPUS:-1}
 WORKERS=${WORKERS:-4}
 SAVE_EVERY=${SAVE_EVERY:-200}
 DEVICE=${DEVICE:-cuda}
+N_4DMATCH=${N_4DMATCH:-1000}
+N_4DLOMATCH=${N_4DLOMATCH:-400}
+MAX_STEPS=${MAX_STEPS:-}
+VAL_LIMIT=${VAL_LIMIT:-}
+CURVE=${CURVE:-diffpcr/weights/diffpcr_small_curve.json}
+WEIGHTS_OUT=${WEIGHTS_OUT:-diffpcr/weights/diffpcr_small.pt}
 EXPORT=${EXPORT:-0}
 cd "$REPO"
 
@@ -52,8 +64,8 @@ synth() {  # folder, then nonrigid synth's options: every split when the folder 
     [ -d "$out/$split" ] || nonrigid synth --out "$out" "$@" --only-split "$split" --workers "$WORKERS"
   done
 }
-synth "$DATA/s4dm" --n 1000 --preset 4dmatch --seed 100
-synth "$DATA/s4dlo" --n 400 --preset 4dlomatch --seed 200 --no-bundled
+synth "$DATA/s4dm" --n "$N_4DMATCH" --preset 4dmatch --seed 100
+synth "$DATA/s4dlo" --n "$N_4DLOMATCH" --preset 4dlomatch --seed 200 --no-bundled
 if [ ! -d "$DATA/mix/train" ]; then
   mkdir -p "$DATA/mix/train"
   for d in s4dm s4dlo; do for sh in "$DATA/$d"/train/*/; do
@@ -73,6 +85,8 @@ fi
 
 # 2. Train: resume the run folder exactly, or continue the shipped weights with their schedule.
 common=(--epochs "$EPOCHS" --device "$DEVICE" --workers "$WORKERS" --save-every "$SAVE_EVERY" --out "$RUN")
+[ -n "$MAX_STEPS" ] && common+=(--max-steps "$MAX_STEPS")
+[ -n "$VAL_LIMIT" ] && common+=(--val-limit "$VAL_LIMIT")
 if [ -f "$RUN/last.pt" ]; then
   args=(--resume "$RUN/last.pt" "${common[@]}")
 else
@@ -89,12 +103,14 @@ else
 fi
 
 # 3. The curve beside the model card, then (EXPORT=1) the shipped weights, only when validation improves.
-if [ ! -f diffpcr/weights/diffpcr_small_curve.json ]; then
-  python -m benchmarks.training_curve --start-from diffpcr/weights/diffpcr_small.pt --start-val-data "$DATA/mix" \
-    --start-set sampler.init=gaussian
+curve=(--json "$CURVE" --png "${CURVE%.json}.png")
+if [ ! -f "$CURVE" ]; then
+  python -m benchmarks.training_curve "${curve[@]}" --start-from diffpcr/weights/diffpcr_small.pt \
+    --start-val-data "$DATA/mix" --start-set sampler.init=gaussian
 fi
-python -m benchmarks.training_curve "$RUN" --x wall_hours
+x=wall_hours; [ "$DEVICE" = "cpu" ] && x=cpu_hours
+python -m benchmarks.training_curve "${curve[@]}" "$RUN" --x "$x"
 if [ "$EXPORT" = "1" ]; then
-  python -m diffpcr.export "$RUN/best.pt" diffpcr/weights/diffpcr_small.pt --set sampler.init=backbone \
-    --only-if-better --val-data "$DATA/mix"
+  python -m diffpcr.export "$RUN/best.pt" "$WEIGHTS_OUT" --set sampler.init=backbone \
+    --only-if-better --val-data "$DATA/mix" ${VAL_LIMIT:+--val-limit "$VAL_LIMIT"}
 fi
