@@ -66,7 +66,7 @@ from .model import DiffPCR, load_checkpoint, match_pair, needs_find_unused_param
 from .preprocess import calibrate_neighbour_limits
 
 __all__ = ["TrainOptions", "TrainState", "DistInfo", "init_distributed", "build_optimizer", "build_scheduler",
-           "build_training", "resume_training", "start_from_weights", "train_step", "matcher_metrics", "validate",
+           "build_training", "resume_training", "start_from_weights", "train_step", "validate",
            "train", "register_cli", "main"]
 
 
@@ -162,13 +162,6 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg) -> torch.optim.lr_sch
 
 def _step_seed(seed: int, rank: int, step: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(rank), int(step)]).generate_state(1)[0])
-
-
-def matcher_metrics(pair, corr, eval_cfg: Optional[EvalConfig] = None) -> dict:
-    """``nonrigid.pipeline.correspondence_metrics(pair, corr, eval_cfg)``: {IR, NFMR (%), num_correspondences} as
-    ``nonrigid run``/``eval`` compute them (``eval_cfg`` None: the ``EvalConfig`` defaults). Kept for the callers
-    that import it from here; it computes nothing itself."""
-    return correspondence_metrics(pair, corr, eval_cfg)
 
 
 def validate(model: DiffPCR, dataset: FourDMatchPairs, steps: int, seed: int, dist_info: DistInfo,

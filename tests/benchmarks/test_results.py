@@ -18,11 +18,11 @@ import torch
 from diffpcr.model import save_checkpoint
 from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs, check_claims,
                                 matcher_settings, render_page)
-from diffpcr.train import matcher_metrics
 from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
 from nonrigid.registry import build_matcher
+from nonrigid.pipeline import correspondence_metrics
 from tests.helpers import make_pair_npz, tiny_config, tiny_model
 
 # NDP shrunk to one level and two iterations: the page's plumbing is under test here, not NDP.
@@ -182,7 +182,7 @@ def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
                                      ("diffpcr", {"steps": REFERENCE_STEPS, "eta": 1.0},
                                       f"diffpcr_s{REFERENCE_STEPS}_eta1")):
         corr = build_matcher(plugin, {"weights": str(inputs["weights"]), **options}, seed=0).match(pair)
-        expected = matcher_metrics(pair, corr)
+        expected = correspondence_metrics(pair, corr)
         row = next(r for r in rows if r["pair"] == name and r["setting"] == setting)
         assert row["num_correspondences"] == expected["num_correspondences"], setting
         assert row["IR"] == pytest.approx(expected["IR"], abs=1e-9) and row["NFMR"] == pytest.approx(expected["NFMR"])
@@ -337,8 +337,6 @@ def test_render_page_is_pure_and_says_when_nothing_ran():
 
 def test_the_template_section_renders_the_benchs_tables_pictures_and_checks():
     """The template section from a real ``bench --only template`` result (docs/refine_bench.json)."""
-    from pathlib import Path
-
     bench = json.loads((Path(__file__).resolve().parents[2] / "docs" / "refine_bench.json").read_text())["template"]
     bench["shape_transfer"]["figures"] = {"ndp": "a.png", "ndp+refine": "b.png"}
     section = {"status": "ok", "title": "Template", "command": "nonrigid bench --results --sections template",

@@ -358,7 +358,8 @@ def test_overfitting_one_pair_drives_l_simple_down_and_reaches_high_ir(tmp_path)
     sphere, but with the 0.04 m IR threshold equal to the coarse spacing, as in the paper (at the small preset's
     0.08 m spacing, 0.04 m is half a node spacing: even E⁰ itself scores ≈ 97 % there)."""
     from diffpcr.preprocess import calibrate_neighbour_limits
-    from diffpcr.train import build_optimizer, matcher_metrics
+    from diffpcr.train import build_optimizer
+    from nonrigid.pipeline import correspondence_metrics as matcher_metrics
 
     scaled_pair_npz(tmp_path / "s" / "pair.npz", 0.5, n=800, seed=0)
     paper = presets()["paper"]
