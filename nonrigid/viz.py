@@ -258,9 +258,9 @@ def _count(n: int) -> str:
 def _decimate(points: np.ndarray, faces: Optional[np.ndarray], max_points: int, seed: int = 0):
     """``(reduce, faces)`` that draw a cloud or mesh of more than ``max_points`` vertices with at most that many.
 
-    A cloud (no faces): a fixed random subset (``seed``). A mesh: vertex clustering on a grid, the cell grown
-    until at most ``max_points`` cells hold vertices; each cell becomes one vertex, faces are re-indexed and those
-    that collapse (or repeat) dropped, so the surface stays closed where it was. ``reduce(values)`` maps any
+    A cloud (no faces): a fixed random subset (``seed``). A mesh: vertex clustering
+    (:func:`nonrigid.meshops.cluster_mesh`, the refine stage's proxy); each cluster becomes one vertex, faces are
+    re-indexed and those that collapse (or repeat) dropped, so the surface stays closed where it was. ``reduce(values)`` maps any
     per-vertex array of the input ((N,) or (N, C)) to the drawn vertices: the subset, or each cell's mean (so
     the warped source, decimated with the source's cells, keeps its vertex-for-vertex link to it).
     """
@@ -268,18 +268,10 @@ def _decimate(points: np.ndarray, faces: Optional[np.ndarray], max_points: int, 
     if faces is None or not faces.size:
         keep = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
         return (lambda values: values[keep]), faces
-    lo = points.min(axis=0)
-    extent = np.maximum(points.max(axis=0) - lo, 1e-12)
-    cell = float(np.linalg.norm(extent)) / np.sqrt(max_points)  # a surface fills ~ (size / cell)^2 cells
-    for _ in range(20):
-        grid = np.floor((points - lo) / cell).astype(np.int64)
-        dims = grid.max(axis=0) + 1
-        keys = (grid[:, 0] * dims[1] + grid[:, 1]) * dims[2] + grid[:, 2]
-        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-        if counts.shape[0] <= max_points:
-            break
-        cell *= 1.05 * np.sqrt(counts.shape[0] / max_points)
-    inverse = inverse.reshape(-1)
+    from .meshops import cluster_mesh
+
+    inverse, new_faces = cluster_mesh(points, faces, max_points)
+    counts = np.bincount(inverse)
     num = counts.shape[0]
 
     def reduce(values: np.ndarray) -> np.ndarray:
@@ -288,14 +280,7 @@ def _decimate(points: np.ndarray, faces: Optional[np.ndarray], max_points: int, 
         sums = np.stack([np.bincount(inverse, weights=flat[:, j], minlength=num) for j in range(flat.shape[1])], 1)
         return (sums / counts[:, None]).reshape((num,) + values.shape[1:])
 
-    new = inverse[faces]
-    new = new[(new[:, 0] != new[:, 1]) & (new[:, 1] != new[:, 2]) & (new[:, 0] != new[:, 2])]
-    ordered = np.sort(new, axis=1)
-    if num < 2**20:  # one int64 key per face
-        _, first = np.unique((ordered[:, 0] * num + ordered[:, 1]) * num + ordered[:, 2], return_index=True)
-    else:
-        _, first = np.unique(ordered, axis=0, return_index=True)
-    return reduce, new[np.sort(first)]
+    return reduce, new_faces
 
 
 def _geometry(points: np.ndarray, faces: Optional[np.ndarray]):
