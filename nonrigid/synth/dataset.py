@@ -311,6 +311,8 @@ def generate(
     n = int(n)
     try:
         preset_obj = get_preset(preset)
+    except InputError as exc:  # "synth: preset: unknown preset ..." named again as the option
+        raise InputError("--preset", exc.message.removeprefix("preset: ")) from None
     except ValueError as exc:
         raise InputError("--preset", str(exc)) from None
     if len(splits) != 3 or min(splits) < 0 or abs(sum(splits) - 1.0) > 1e-6:

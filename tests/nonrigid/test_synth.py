@@ -420,6 +420,7 @@ def test_bad_arguments_raise_input_error(tmp_path, kwargs, option):
     with pytest.raises(InputError) as err:
         generate(tmp_path / "x", **args)
     assert err.value.path == option
+    assert str(err.value).count(": ") <= 2 and "preset: preset" not in str(err.value)  # the option named once
 
 
 def test_mesh_file_without_faces_is_refused(tmp_path):
