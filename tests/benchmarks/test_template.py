@@ -40,3 +40,19 @@ def test_unrefined_is_the_back_ends_result(tmp_path):
     tgt_mm.vertices = np.asarray(tgt.vertices) * 1000.0
     framed = nonrigid.register(mm, tgt_mm, units="mm", **fast)  # a FramedDeformation around the refined one
     np.testing.assert_allclose(unrefined(framed), np.asarray(mm.vertices), atol=1e-3)
+
+
+def test_shape_transfer_figures_are_written_or_say_why(tmp_path):
+    from benchmarks.template import SHAPE_TRANSFER_FIGURES, _shape_transfer_figures
+
+    src = trimesh.creation.icosphere(subdivisions=2)
+    tgt = trimesh.Trimesh(np.asarray(src.vertices) * [1.1, 1.0, 0.9], src.faces, process=False)
+    warped = {"ndp": np.asarray(src.vertices) * 1.05, "ndp+refine": np.asarray(tgt.vertices)}
+    quality = {"ndp": {"surface_mean_m": 0.05}, "ndp+refine": {"surface_mean_m": 0.0}}
+    out = _shape_transfer_figures(tmp_path, src, tgt, warped, quality)
+    if "skipped" in out:  # no off-screen OpenGL on this machine: one line why, no file
+        assert "off-screen" in out["skipped"] and not list(tmp_path.iterdir())
+        return
+    assert out == SHAPE_TRANSFER_FIGURES
+    for name in out.values():
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
