@@ -762,9 +762,11 @@ def _template_lines(result: dict) -> list[str]:
                   "| row | surface mean / max (mm) | per-vertex error (mm) | landmark error (mm) | flipped | "
                   "refine s |", "|---|---|---|---|---|---|"]
         for key, r in rows.items():
-            error = mm(r["error_mean_m"]) if case == "full" else f"{mm(r['error_seen_m'], 1)} / {mm(r['error_unseen_m'], 1)}"
+            error = (mm(r["error_mean_m"]) if case == "full"
+                     else f"{mm(r['error_seen_m'], 1)} / {mm(r['error_unseen_m'], 1)}")
             rs = "—" if r.get("refine_seconds") is None else f"{r['refine_seconds']:.1f}"
-            lines.append(f"| {labels.get(key, key)} | {mm(r['surface_mean_m'], 3)} / {mm(r['surface_max_m'])} | {error} | "
+            lines.append(f"| {labels.get(key, key)} | {mm(r['surface_mean_m'], 3)} / {mm(r['surface_max_m'])} | "
+                         f"{error} | "
                          f"{mm(r['landmark_error_m'])} | {r['flipped_vs_truth']} | {rs} |")
         lines.append("")
     lines += ["Checks (full scan, the defaults with landmarks): " + "; ".join(

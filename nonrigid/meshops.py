@@ -194,8 +194,8 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
 
 
 def _threads() -> int:
-    """Threads for the GIL-free numpy work here: torch's intra-op setting (``OMP_NUM_THREADS``, ``torch.set_num_threads``),
-    so a user's limit holds."""
+    """Threads for the GIL-free numpy work here: torch's intra-op setting (``OMP_NUM_THREADS``,
+    ``torch.set_num_threads``), so a user's limit holds."""
     import torch
 
     return max(1, int(torch.get_num_threads()))

@@ -47,6 +47,9 @@ Why not per-vertex affine transforms (Amberg's own regulariser): the 4V × 4V sy
 data blocks takes 24 s to factor with SuperLU (scipy's ``spsolve``) at V = 40 962, and conjugate gradients
 need 16 times the work per product and more iterations; the ARAP energy has one scalar V × V matrix.
 
+A mesh of more than ``max_vertices`` vertices is refined through a vertex-clustering proxy whose offsets are blended
+onto every vertex (:func:`refine_mesh`), so the cost beyond the proxy is linear passes over the mesh.
+
 The refined vertices are the output (warped mesh, flow). The deformation the pipeline saves is a
 :class:`RefinedDeformation`: the fitted deformation plus the refinement's offsets at the source vertices,
 so ``warp`` of the source vertices reproduces the refined mesh, and other points (a denser scan of the
@@ -171,8 +174,8 @@ class ArapConfig:
     :func:`nonrigid.meshops.cluster_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
     cost then grows with the mesh only through linear passes. 0: always refine every vertex (about 1.2-2 s per
     10 000 vertices on one core). A proxy costs precision: AlienSoldier (24 856 vertices) through a 15 000-vertex
-    proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (one session, `bench --only template`), hence a bound that refines
-    meshes of the usual template sizes whole."""
+    proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (one session,
+    ``bench --only template``), hence a bound that refines meshes of the usual template sizes whole."""
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -747,7 +750,8 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     members = np.bincount(labels, minlength=count).astype(np.float64)
 
     def mean(x: np.ndarray) -> np.ndarray:
-        return np.stack([np.bincount(labels, weights=x[:, axis], minlength=count) for axis in range(3)], 1) / members[:, None]
+        sums = [np.bincount(labels, weights=x[:, axis], minlength=count) for axis in range(3)]
+        return np.stack(sums, 1) / members[:, None]
 
     proxy_warped = mean(warped)
     proxy_rest = None if rest is None else mean(where)
