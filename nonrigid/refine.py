@@ -174,8 +174,8 @@ class ArapConfig:
     :func:`nonrigid.meshops.cluster_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
     cost then grows with the mesh only through linear passes. 0: always refine every vertex (about 1.2-2 s per
     10 000 vertices on one core). A proxy costs precision: AlienSoldier (24 856 vertices) through a 15 000-vertex
-    proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (one session,
-    ``bench --only template``), hence a bound that refines meshes of the usual template sizes whole."""
+    proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (docs/refine_bench.json,
+    docs/refine_bench_proxy15k.json), hence a bound that refines meshes of the usual template sizes whole."""
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
