@@ -26,8 +26,11 @@ def _digests() -> dict:
 @pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 def test_the_gpu_recipe_runs_at_toy_size_on_the_cpu(tmp_path):
     before = _digests()
+    shipped = torch.load(WEIGHTS / "diffpcr_small.pt", map_location="cpu", weights_only=False)["provenance"]
+    start = int(shipped["step"])  # the lineage's step and epoch the run continues from
     env = dict(os.environ, DEVICE="cpu", RUN=str(tmp_path / "run"), DATA=str(tmp_path / "data"), N_4DMATCH="16",
-               N_4DLOMATCH="16", WORKERS="1", EPOCHS="5", MAX_STEPS="2234", VAL_LIMIT="2", SAVE_EVERY="1", EXPORT="1",
+               N_4DLOMATCH="16", WORKERS="1", EPOCHS=str(int(shipped["epoch"]) + 1), MAX_STEPS=str(start + 2),
+               VAL_LIMIT="2", SAVE_EVERY="1", EXPORT="1",
                CURVE=str(tmp_path / "curve.json"), WEIGHTS_OUT=str(tmp_path / "weights.pt"), OMP_NUM_THREADS="1")
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"  # this venv's nonrigid, python
     proc = subprocess.run(["bash", str(SCRIPT)], env=env, capture_output=True, text=True, timeout=900)
@@ -35,9 +38,9 @@ def test_the_gpu_recipe_runs_at_toy_size_on_the_cpu(tmp_path):
     run = tmp_path / "run"
     assert (run / "last.pt").is_file() and (run / "best.pt").is_file()
     rows = [json.loads(line) for line in (run / "val_log.jsonl").read_text().splitlines()]
-    assert rows and rows[-1]["step"] > 2232  # continued from the shipped weights' step, not from 0
+    assert rows and rows[-1]["step"] == start + 2  # continued from the shipped weights' step, not from 0
     state = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
-    assert state["data"]["init_weights"]["step"] == 2232
+    assert state["data"]["init_weights"]["step"] == start
     curve = json.loads((tmp_path / "curve.json").read_text())
     assert len(curve["points"] if isinstance(curve, dict) and "points" in curve else curve) >= 2
     assert (tmp_path / "curve.png").is_file()
