@@ -1312,4 +1312,11 @@ def _warnings(weights: dict, ablation: Optional[dict], sections: dict) -> list[s
                    "'no timestep conditioning' row does not measure what its name says.")
     if weights.get("card", {}).get("template"):
         out.append(f"The model card `{weights['card']['path']}` is partly unfilled.")
+    older = sorted(name for name, section in sections.items() if section.get("status") == "ok"
+                   and section.get("weights_sha256") and name != "template"
+                   and section["weights_sha256"] != weights.get("sha256"))
+    if older:
+        out.append(f"Warning: section(s) {', '.join(older)} were measured with other weights than "
+                   f"`{weights.get('path')}` (sha256 {weights.get('sha256')}…; each section names its own): rerun "
+                   "them with `--sections` to measure the shipped weights.")
     return out

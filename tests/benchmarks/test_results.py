@@ -353,3 +353,17 @@ def test_the_template_section_renders_the_benchs_tables_pictures_and_checks():
     assert "(img/a.png)" in text and "(img/b.png)" in text
     assert all(any(c["check"] in claim for claim in results["claims"]) for c in bench["checks"])
     assert text.count("Skipped: not run.") == len(SECTIONS) - 1
+
+
+def test_sections_measured_with_other_weights_are_named_in_a_warning():
+    from benchmarks.results import _warnings
+
+    weights = {"path": "w.pt", "sha256": "aaaaaaaaaaaa", "card": {}}
+    sections = {"4dmatch": {"status": "ok", "weights_sha256": "bbbbbbbbbbbb"},
+                "cactus": {"status": "ok", "weights_sha256": "aaaaaaaaaaaa"},
+                "moose": {"status": "skipped", "weights_sha256": "bbbbbbbbbbbb"},
+                "template": {"status": "ok", "weights_sha256": "bbbbbbbbbbbb"}}  # matcher none: no weights used
+    lines = _warnings(weights, None, sections)
+    assert len(lines) == 1 and "section(s) 4dmatch were measured with other weights" in lines[0]
+    sections["4dmatch"]["weights_sha256"] = "aaaaaaaaaaaa"
+    assert _warnings(weights, None, sections) == []
