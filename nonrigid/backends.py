@@ -8,7 +8,7 @@ from typing import Optional
 
 import torch
 
-from .config import build_dataclass
+from .config import NoOptions, build_dataclass
 from .deformations import IdentityDeformation, IDWDeformation, RigidDeformation
 from .errors import InputError
 from .ops.knn import knn
@@ -19,16 +19,12 @@ from .types import Correspondences, PointCloudPair
 __all__ = ["IdentityBackend", "RigidBackend", "RigidConfig", "IDWBackend", "IDWConfig", "icp"]
 
 
-@dataclass
-class _NoOptions:
-    pass
-
 
 class IdentityBackend:
     """No motion at all: the floor every method must beat."""
 
     def __init__(self, options: dict, *, device: torch.device, seed: int) -> None:
-        build_dataclass(_NoOptions, options, "backend")
+        build_dataclass(NoOptions, options, "backend")
 
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences]) -> IdentityDeformation:
         return IdentityDeformation()

@@ -12,8 +12,8 @@ import yaml
 
 from .errors import InputError, InputWarning
 
-__all__ = ["parse_value", "apply_overrides", "build_dataclass", "build_preset", "load_yaml", "dump_yaml",
-           "deep_merge"]
+__all__ = ["parse_value", "apply_overrides", "build_dataclass", "NoOptions", "build_preset", "load_yaml",
+           "dump_yaml", "deep_merge"]
 
 
 def parse_value(text: str) -> Any:
@@ -113,6 +113,11 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     if hint is Any or origin is dict and isinstance(value, dict):
         return value
     raise InputError("--set", f"{where}: expected {getattr(hint, '__name__', hint)}, got {value!r}")
+
+
+@dataclasses.dataclass
+class NoOptions:
+    """The options of a plugin that takes none: ``build_dataclass(NoOptions, options, where)`` refuses any key."""
 
 
 def build_dataclass(cls: type, values: dict, where: str = "") -> Any:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import torch
 
-from .config import build_dataclass
+from .config import NoOptions, build_dataclass
 from .errors import InputError
 from .io import read_lepard_matches
 from .ops.knn import knn
@@ -29,15 +29,11 @@ class NoMatcher:
     produces_matches = False
 
     def __init__(self, options: dict, *, device: torch.device, seed: int) -> None:
-        build_dataclass(_NoOptions, options, "matcher")
+        build_dataclass(NoOptions, options, "matcher")
 
     def match(self, pair: PointCloudPair) -> Correspondences:
         return Correspondences.empty(pair.src, matcher="none")
 
-
-@dataclass
-class _NoOptions:
-    pass
 
 
 @dataclass

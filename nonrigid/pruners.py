@@ -39,7 +39,7 @@ from typing import NamedTuple
 
 import torch
 
-from .config import build_dataclass
+from .config import NoOptions, build_dataclass
 from .errors import InputError
 from .types import Correspondences, PointCloudPair
 
@@ -79,15 +79,11 @@ class NoPruner:
     """Pruner ``none``: every match goes on to the back-end unchanged."""
 
     def __init__(self, options: dict, *, device: torch.device, seed: int) -> None:
-        build_dataclass(_NoOptions, options, "pruner")
+        build_dataclass(NoOptions, options, "pruner")
 
     def prune(self, pair: PointCloudPair, corr: Correspondences) -> Correspondences:
         return _with_prune_meta(corr, prune_meta("none", len(corr), len(corr), {}))
 
-
-@dataclass
-class _NoOptions:
-    pass
 
 
 @dataclass

@@ -65,7 +65,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 import torch
 
-from .config import build_dataclass
+from .config import NoOptions, build_dataclass
 from .errors import InputError
 from .meshops import boundary_vertices, face_normals, mesh_edges, one_ring_rotations, vertex_areas, vertex_normals
 from .types import Deformation, PointCloudPair
@@ -96,16 +96,12 @@ __all__ = [
 # ------------------------------------------------------------------------------------------------ plugins
 
 
-@dataclass
-class _NoOptions:
-    pass
-
 
 class NoRefiner:
     """Refiner ``none``: the warped vertices as the deformation put them."""
 
     def __init__(self, options: dict, *, device: torch.device, seed: int) -> None:
-        build_dataclass(_NoOptions, options, "refine")
+        build_dataclass(NoOptions, options, "refine")
 
     def refine(self, pair: PointCloudPair, warped: torch.Tensor) -> tuple[torch.Tensor, dict]:
         return warped, {"refiner": "none"}
