@@ -166,13 +166,12 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
                      k: int = 8, chunk: int = 65536) -> np.ndarray:
     """(P,) distance from each point to the target: its surface when ``target_faces`` is given (exact
     point-to-triangle distance over the candidate triangles of the module docstring), else its nearest point."""
-    from scipy.spatial import cKDTree
+    from .ops.knn import kdtree
 
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     verts = np.asarray(target_vertices, dtype=np.float64).reshape(-1, 3)
     k = max(1, min(int(k), len(verts)))
-    # an unbalanced, non-compact tree: its query was 8x faster on a midpoint-subdivided 1.35 M-vertex mesh
-    near_dist, near_vertex = cKDTree(verts, balanced_tree=False, compact_nodes=False).query(pts, k=k)
+    near_dist, near_vertex = kdtree(verts).query(pts, k=k)
     near_dist = np.asarray(near_dist, dtype=np.float64).reshape(len(pts), k)[:, 0]
     if target_faces is None or len(target_faces) == 0:
         return near_dist

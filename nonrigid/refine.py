@@ -298,7 +298,7 @@ def target_surface(points: np.ndarray, faces: Optional[np.ndarray] = None, k: in
     its centroids and keeps at most ``max_points`` of its vertices (a seeded random subset), their normals and border
     flags exact from the triangles around them; a cloud keeps a seeded random subset before its normals are
     estimated. The subset follows the input's density."""
-    from scipy.spatial import cKDTree
+    from .ops.knn import kdtree
 
     pts = np.asarray(points, dtype=np.float64)
     rng = np.random.default_rng(seed)
@@ -307,9 +307,6 @@ def target_surface(points: np.ndarray, faces: Optional[np.ndarray] = None, k: in
         if max_points is None or count <= max_points:
             return None
         return np.sort(rng.choice(count, int(max_points), replace=False))
-
-    def tree_of(x: np.ndarray):
-        return cKDTree(x, balanced_tree=False, compact_nodes=False)  # faster to build, and to query on dense meshes
 
     if faces is not None and len(faces):
         faces = np.asarray(faces, dtype=np.int64)
@@ -339,15 +336,15 @@ def target_surface(points: np.ndarray, faces: Optional[np.ndarray] = None, k: in
             pick = subset(len(keep))
             keep = keep if pick is None else keep[pick]
             points, normals, on_border = points[keep], normals[keep], on_border[keep]
-        tree = tree_of(points)
+        tree = kdtree(points)
         return TargetSurface(points, normals, on_border, _spacing(points, tree), tree, "mesh")
     pick = subset(len(pts))
     if pick is not None:
         pts = pts[pick]
-    normals, boundary, projected = estimate_normals(pts, k, boundary_ratio, tree_of(pts))
+    normals, boundary, projected = estimate_normals(pts, k, boundary_ratio, kdtree(pts))
     if denoise:
         pts = projected
-    tree = tree_of(pts)
+    tree = kdtree(pts)
     return TargetSurface(pts, normals, boundary, _spacing(pts, tree), tree, "cloud")
 
 

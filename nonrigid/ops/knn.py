@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["KNNResult", "knn", "nn_sq_dists"]
+__all__ = ["KNNResult", "knn", "nn_sq_dists", "kdtree"]
 
 # Largest chunk × N working matrix of the torch path, in elements.
 _MAX_BLOCK = 2**25
@@ -128,13 +128,18 @@ def _knn_idx_torch(query: torch.Tensor, points: torch.Tensor, k: int, chunk: int
     return torch.cat(out)
 
 
-def _knn_idx_kdtree(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
-    """(P, k) int64 indices from scipy's cKDTree (built on ``points``, float64)."""
+def kdtree(points: np.ndarray):
+    """scipy's ``cKDTree`` over ``points`` (N, D), unbalanced and non-compact: faster to build, and its queries were
+    up to 8x faster on a midpoint-subdivided 1.35 M-vertex mesh. The one place this project builds its trees."""
     from scipy.spatial import cKDTree
 
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def _knn_idx_kdtree(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    """(P, k) int64 indices from scipy's cKDTree (built on ``points``, float64)."""
     pts = points.detach().cpu().to(torch.float64).numpy()
     qry = query.detach().cpu().to(torch.float64).numpy()
-    # unbalanced, non-compact: faster to build, and its queries were up to 8x faster on dense subdivided meshes
-    _, idx = cKDTree(pts, balanced_tree=False, compact_nodes=False).query(qry, k=k, workers=-1)
+    _, idx = kdtree(pts).query(qry, k=k, workers=-1)
     idx = np.asarray(idx, dtype=np.int64).reshape(qry.shape[0], k)
     return torch.from_numpy(idx).to(query.device)
