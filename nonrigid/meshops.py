@@ -32,6 +32,7 @@ __all__ = [
     "edge_distortion",
     "mesh_quality",
     "cluster_mesh",
+    "cluster_means",
 ]
 
 
@@ -356,6 +357,17 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, max_vertices: int) -> 
     else:
         _, first = np.unique(ordered, axis=0, return_index=True)
     return labels, corners[np.sort(first)]
+
+
+def cluster_means(labels: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The mean of ``values`` ((N,) or (N, C)) over each cluster of ``labels`` ((N,) int, 0..K-1, every one used, as
+    :func:`cluster_mesh` gives them): (K,) or (K, C) float64."""
+    values = np.asarray(values, dtype=np.float64)
+    flat = values.reshape(len(labels), -1)
+    num = int(labels.max()) + 1 if len(labels) else 0
+    counts = np.bincount(labels, minlength=num)
+    sums = np.stack([np.bincount(labels, weights=flat[:, j], minlength=num) for j in range(flat.shape[1])], 1)
+    return (sums / counts[:, None]).reshape((num,) + values.shape[1:])
 
 
 SURFACE_DISTANCE_POINTS = 20_000

@@ -729,7 +729,7 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     of_vertices, seconds} and the displacement figures of every vertex.
     """
     from .flow import idw_interpolate
-    from .meshops import cluster_mesh
+    from .meshops import cluster_means, cluster_mesh
 
     cfg = cfg or ArapConfig()
     warped = np.asarray(warped, dtype=np.float64)
@@ -740,14 +740,8 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     where = warped if rest is None else np.asarray(rest, dtype=np.float64)  # the space offsets are blended in
     labels, proxy_faces = cluster_mesh(where, faces, cfg.max_vertices)
     count = int(labels.max()) + 1
-    members = np.bincount(labels, minlength=count).astype(np.float64)
-
-    def mean(x: np.ndarray) -> np.ndarray:
-        sums = [np.bincount(labels, weights=x[:, axis], minlength=count) for axis in range(3)]
-        return np.stack(sums, 1) / members[:, None]
-
-    proxy_warped = mean(warped)
-    proxy_rest = None if rest is None else mean(where)
+    proxy_warped = cluster_means(labels, warped)
+    proxy_rest = None if rest is None else cluster_means(labels, where)
     lm_idx = lm_pts = None
     if landmark_idx is not None and len(landmark_idx):
         lm_src = np.asarray(landmark_idx, dtype=np.int64)

@@ -260,27 +260,19 @@ def _decimate(points: np.ndarray, faces: Optional[np.ndarray], max_points: int, 
 
     A cloud (no faces): a fixed random subset (``seed``). A mesh: vertex clustering
     (:func:`nonrigid.meshops.cluster_mesh`, the refine stage's proxy); each cluster becomes one vertex, faces are
-    re-indexed and those that collapse (or repeat) dropped, so the surface stays closed where it was. ``reduce(values)`` maps any
-    per-vertex array of the input ((N,) or (N, C)) to the drawn vertices: the subset, or each cell's mean (so
+    re-indexed and those that collapse (or repeat) dropped, so the surface stays closed where it was.
+    ``reduce(values)`` maps any per-vertex array of the input ((N,) or (N, C)) to the drawn vertices: the subset,
+    or each cluster's mean (:func:`nonrigid.meshops.cluster_means`; so
     the warped source, decimated with the source's cells, keeps its vertex-for-vertex link to it).
     """
     n = points.shape[0]
     if faces is None or not faces.size:
         keep = np.sort(np.random.default_rng(seed).choice(n, size=max_points, replace=False))
         return (lambda values: values[keep]), faces
-    from .meshops import cluster_mesh
+    from .meshops import cluster_means, cluster_mesh
 
     inverse, new_faces = cluster_mesh(points, faces, max_points)
-    counts = np.bincount(inverse)
-    num = counts.shape[0]
-
-    def reduce(values: np.ndarray) -> np.ndarray:
-        values = np.asarray(values, dtype=np.float64)
-        flat = values.reshape(n, -1)
-        sums = np.stack([np.bincount(inverse, weights=flat[:, j], minlength=num) for j in range(flat.shape[1])], 1)
-        return (sums / counts[:, None]).reshape((num,) + values.shape[1:])
-
-    return reduce, new_faces
+    return (lambda values: cluster_means(inverse, values)), new_faces
 
 
 def _geometry(points: np.ndarray, faces: Optional[np.ndarray]):

@@ -179,3 +179,14 @@ def test_cluster_mesh_keeps_orientation_and_the_two_sides_of_a_thin_sheet():
     sheet_faces = np.concatenate([tri, tri[:, ::-1] + n * n])  # the bottom faces down
     labels, _ = cluster_mesh(sheet, sheet_faces, 100)
     assert not set(labels[: n * n]) & set(labels[n * n:])
+
+
+def test_cluster_means_against_a_loop():
+    from nonrigid.meshops import cluster_means
+
+    rng = np.random.default_rng(3)
+    labels = rng.permutation(np.arange(50) % 7)
+    values = rng.normal(size=(50, 3))
+    want = np.stack([values[labels == k].mean(axis=0) for k in range(7)])
+    np.testing.assert_allclose(cluster_means(labels, values), want, atol=1e-12)
+    np.testing.assert_allclose(cluster_means(labels, values[:, 0]), want[:, 0], atol=1e-12)
