@@ -33,6 +33,7 @@ __all__ = [
     "mesh_quality",
     "cluster_mesh",
     "cluster_means",
+    "proxy_mesh",
 ]
 
 
@@ -72,7 +73,15 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> 
     else twice the triangle's area long."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    a = v[f[:, 0]]
+    b, c = v[f[:, 1]] - a, v[f[:, 2]] - a
+    cross = np.empty_like(b)  # b × c per component: 0.085 s on 2.7 M triangles, np.cross 0.11-0.29 s
+    np.multiply(b[:, 1], c[:, 2], out=cross[:, 0])
+    cross[:, 0] -= b[:, 2] * c[:, 1]
+    np.multiply(b[:, 2], c[:, 0], out=cross[:, 1])
+    cross[:, 1] -= b[:, 0] * c[:, 2]
+    np.multiply(b[:, 0], c[:, 1], out=cross[:, 2])
+    cross[:, 2] -= b[:, 1] * c[:, 0]
     if not unit:
         return cross
     norm = np.linalg.norm(cross, axis=1, keepdims=True)
@@ -193,14 +202,6 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
     return np.minimum(out, near_dist)
 
 
-def _threads() -> int:
-    """Threads for the GIL-free numpy work here: torch's intra-op setting (``OMP_NUM_THREADS``,
-    ``torch.set_num_threads``), so a user's limit holds."""
-    import torch
-
-    return max(1, int(torch.get_num_threads()))
-
-
 def _closest_rotations(mats: np.ndarray) -> np.ndarray:
     u, _, vt = np.linalg.svd(mats)
     rot = u @ vt
@@ -219,9 +220,11 @@ ROTATION_CHUNK = 16_384
 def closest_rotations(mats: np.ndarray) -> np.ndarray:
     """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U Vᵀ of its SVD, the sign of the last singular
     vector flipped where that would be a reflection. Batches above ``2 · ROTATION_CHUNK`` are split over
-    :func:`_threads` threads."""
+    :func:`~nonrigid.ops.knn.worker_threads` threads."""
+    from .ops.knn import worker_threads
+
     mats = np.asarray(mats, dtype=np.float64)
-    threads = _threads()
+    threads = worker_threads()
     if threads == 1 or len(mats) < 2 * ROTATION_CHUNK:
         return _closest_rotations(mats)
     from concurrent.futures import ThreadPoolExecutor
@@ -370,6 +373,45 @@ def cluster_means(labels: np.ndarray, values: np.ndarray) -> np.ndarray:
     return (sums / counts[:, None]).reshape((num,) + values.shape[1:])
 
 
+PROXY_SAMPLE = 5_000
+"""Vertices (a seeded subset) on which :func:`proxy_mesh` measures a proxy's deviation from its mesh."""
+
+
+def proxy_mesh(vertices: np.ndarray, faces: np.ndarray, max_vertices: int, tolerance: float,
+               seed: int = 0) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The coarsest vertex-clustering proxy (:func:`cluster_mesh`, vertices at their clusters' means) that stays within
+    ``tolerance`` of the mesh, of at most ``max_vertices`` vertices.
+
+    The deviation is the mean distance from the mesh's vertices (a seeded subset of :data:`PROXY_SAMPLE`) to the
+    proxy's surface, over the mesh's bounding-box diagonal. The first proxy asked for has a quarter of
+    ``max_vertices``; while its deviation is above ``tolerance`` the next asks for as many more vertices as the
+    deviation is too large, and a fifth or last try has ``max_vertices`` (on a smooth surface the deviation falls
+    about as 1 / vertices, so one or two tries suffice). ``tolerance`` 0 asks for ``max_vertices`` at once.
+
+    Returns (labels (V,), proxy faces (F', 3), ``{"deviation": the chosen proxy's, relative, "tries":
+    [{"asked", "vertices", "deviation"}, ...]}``).
+    """
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    max_vertices = max(4, int(max_vertices))
+    extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
+    sample = v
+    if len(v) > PROXY_SAMPLE:
+        sample = v[np.sort(np.random.default_rng(seed).choice(len(v), PROXY_SAMPLE, replace=False))]
+    asked = max_vertices if tolerance <= 0 else max(4, max_vertices // 4)
+    tries = []
+    for attempt in range(5):
+        labels, proxy_faces = cluster_mesh(v, f, asked)
+        distance = surface_distance(sample, cluster_means(labels, v), proxy_faces)
+        deviation = float(distance.mean()) / extent if extent > 0 else 0.0
+        tries.append({"asked": int(asked), "vertices": int(labels.max()) + 1, "deviation": deviation})
+        if deviation <= tolerance or asked >= max_vertices:
+            break
+        grow = 1.2 * deviation / tolerance
+        asked = max_vertices if attempt == 3 else min(max_vertices, int(np.ceil(asked * grow)))
+    return labels, proxy_faces, {"deviation": deviation, "tries": tries}
+
+
 SURFACE_DISTANCE_POINTS = 20_000
 """Warped vertices whose surface distance :func:`mesh_quality` measures, at most (a seeded subset above)."""
 
@@ -405,11 +447,12 @@ def mesh_quality(src_vertices: np.ndarray, warped_vertices: np.ndarray, faces: n
         measured = warped[np.sort(np.random.default_rng(seed).choice(len(warped), int(max_points), replace=False))]
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(1) as pool:  # the surface distance (GIL-free tree work) beside the edge and fold passes
+    with ThreadPoolExecutor(2) as pool:  # the surface distance (GIL-free tree work) beside the edge and fold passes
         pending = pool.submit(surface_distance, measured, target_points, target_faces)
+        normals_pending = [pool.submit(face_normals, v, faces, False) for v in (src_vertices, warped)]
         edges = mesh_edges(faces)
         distortion = edge_distortion(src_vertices, warped, edges)
-        normals = (face_normals(src_vertices, faces, unit=False), face_normals(warped, faces, unit=False))
+        normals = tuple(p.result() for p in normals_pending)
         folded = int(folded_faces(src_vertices, warped, faces, edges, normals).sum())
         flipped = int(flipped_faces(src_vertices, warped, faces, remove_rotation=True, normals=normals).sum())
         dist = pending.result()

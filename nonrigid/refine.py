@@ -68,6 +68,7 @@ import torch
 from .config import NoOptions, build_dataclass
 from .errors import InputError
 from .meshops import boundary_vertices, face_normals, mesh_edges, one_ring_rotations, vertex_areas, vertex_normals
+from .ops.knn import worker_threads
 from .types import Deformation, PointCloudPair
 
 __all__ = [
@@ -167,11 +168,18 @@ class ArapConfig:
     """The least number of target points :attr:`target_points_per_vertex` keeps."""
     max_vertices: int = 50_000
     """A source mesh of more vertices is refined through a proxy of at most this many (vertex clustering,
-    :func:`nonrigid.meshops.cluster_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
+    :func:`nonrigid.meshops.proxy_mesh`), whose offsets are interpolated to every vertex (:func:`refine_mesh`): the
     cost then grows with the mesh only through linear passes. 0: always refine every vertex (about 1.2-2 s per
     10 000 vertices on one core). A proxy costs precision: AlienSoldier (24 856 vertices) through a 15 000-vertex
     proxy ended 3.8 mm from Ortiz's surface at the median against 1.35 mm refined whole (docs/refine_bench.json,
     docs/refine_bench_proxy15k.json), hence a bound that refines meshes of the usual template sizes whole."""
+    proxy_tolerance: float = 2e-4
+    """Above :attr:`max_vertices`, the proxy is the coarsest (from a quarter of ``max_vertices`` up) whose surface
+    stays within this fraction of the mesh's bounding-box diagonal of its vertices on average
+    (:func:`nonrigid.meshops.proxy_mesh`): 0.19 mm on the 0.95 m cactus, about the refinement's own accuracy there
+    (0.162 mm mean surface distance on the full scan, docs/refine_bench.json), so a finer proxy buys nothing the
+    refinement could keep. A scan denser than its detail (the 1.35 M-vertex subdivided cactus: a 10 k proxy, 6 s)
+    then costs a quarter of the bound's proxy (38 k, 17 s). 0: always ``max_vertices``."""
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> None:
@@ -191,7 +199,7 @@ class ArapConfig:
             if not getattr(self, name) > 0:
                 bad(name, f"must be > 0, got {getattr(self, name)}")
         for name in ("prior_weight", "landmark_weight", "min_length_edges", "coarse_size", "max_vertices",
-                     "target_points_per_vertex", "min_target_points"):
+                     "target_points_per_vertex", "min_target_points", "proxy_tolerance"):
             if not getattr(self, name) >= 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         for name in ("iterations", "neighbours", "cg_max_iterations"):
@@ -248,7 +256,7 @@ class TargetSurface(NamedTuple):
 def _spacing(points: np.ndarray, tree, k: int = 8) -> np.ndarray:
     """(M,) the mean distance of each point to its ``k`` - 1 nearest other points."""
     k = max(2, min(int(k), len(points)))
-    dist, _ = tree.query(points, k=k)
+    dist, _ = tree.query(points, k=k, workers=worker_threads())
     return np.asarray(dist, dtype=np.float64)[:, 1:].mean(axis=1)
 
 
@@ -271,7 +279,7 @@ def estimate_normals(points: np.ndarray, k: int = 16, boundary_ratio: float = 0.
     pts = np.asarray(points, dtype=np.float64)
     tree = tree or cKDTree(pts)
     k = max(3, min(int(k), len(pts)))
-    _, idx = tree.query(pts, k=k)
+    _, idx = tree.query(pts, k=k, workers=worker_threads())
     nbrs = pts[idx]  # (M, k, 3)
     centroid = nbrs.mean(axis=1)
     centred = nbrs - centroid[:, None, :]
@@ -351,9 +359,9 @@ def target_surface(points: np.ndarray, faces: Optional[np.ndarray] = None, k: in
 def _orient_target(target: TargetSurface, warped: np.ndarray, warped_normals: np.ndarray) -> TargetSurface:
     """Target normals made to agree with the nearest warped vertex: point by point for a cloud (PCA normals
     have no sign), and as a whole for a mesh (an inside-out mesh)."""
-    from scipy.spatial import cKDTree
+    from .ops.knn import kdtree
 
-    _, nearest = cKDTree(warped).query(target.points, k=1)
+    _, nearest = kdtree(warped).query(target.points, k=1, workers=worker_threads())
     agree = np.einsum("ij,ij->i", target.normals, warped_normals[nearest]) >= 0
     if target.kind == "cloud":
         normals = np.where(agree[:, None], target.normals, -target.normals)
@@ -392,7 +400,7 @@ def match_and_gate(points: np.ndarray, normals: np.ndarray, target: TargetSurfac
         closest (V, 3), their normals (V, 3), valid (V,) bool, and ``{"distance", "angle", "boundary"}``: how
         many were dropped for each reason (a correspondence counts under the first reason that drops it).
     """
-    dist, idx = target.tree.query(points, k=1)
+    dist, idx = target.tree.query(points, k=1, workers=worker_threads())
     closest = target.points[idx]
     t_normals = target.normals[idx]
     far = dist > max_distance
@@ -693,7 +701,7 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
                 break
         steps.append(record)
     normals = vertex_normals(p, faces)
-    dist, _ = tgt.tree.query(p, k=1)
+    dist, _ = tgt.tree.query(p, k=1, workers=worker_threads())
     _, _, valid, dropped = match_and_gate(p, normals, tgt, cfg.max_distance, cfg.max_angle, cfg.boundary)
     refined = p * extent + centre
     diagnostics = {
@@ -721,15 +729,16 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
                 cfg: Optional[ArapConfig] = None) -> tuple[np.ndarray, dict]:
     """:func:`refine_arap` of every vertex, or, above ``cfg.max_vertices``, of a proxy mesh.
 
-    The proxy (:func:`nonrigid.meshops.cluster_mesh` of the rest mesh) has at its vertices the mean rest and warped
-    positions of their clusters; a landmark moves its cluster so that its own vertex would land. The refined proxy's
-    offsets (refined − warped) reach every vertex by inverse-distance weights over its 4 nearest proxy vertices in the
-    rest shape (the source; the warped mesh with ``rest: warped``), the blend :class:`RefinedDeformation` uses.
+    The proxy (:func:`nonrigid.meshops.proxy_mesh` of the rest mesh, within ``cfg.proxy_tolerance``) has at its
+    vertices the mean rest and warped positions of their clusters; a landmark moves its cluster so that its own vertex
+    would land. The refined proxy's offsets (refined − warped) reach every vertex by inverse-distance weights over its
+    4 nearest proxy vertices in the rest shape (the source; the warped mesh with ``rest: warped``), the blend
+    :class:`RefinedDeformation` uses.
     Same arguments and returns as :func:`refine_arap`; the diagnostics then have ``proxy`` {vertices, faces,
-    of_vertices, seconds} and the displacement figures of every vertex.
+    of_vertices, deviation, tries, seconds} and the displacement figures of every vertex.
     """
     from .flow import idw_interpolate
-    from .meshops import cluster_means, cluster_mesh
+    from .meshops import cluster_means, proxy_mesh
 
     cfg = cfg or ArapConfig()
     warped = np.asarray(warped, dtype=np.float64)
@@ -738,7 +747,7 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
         return refine_arap(rest, warped, faces, target_points, target_faces, landmark_idx, landmark_points, cfg)
     t0 = time.perf_counter()
     where = warped if rest is None else np.asarray(rest, dtype=np.float64)  # the space offsets are blended in
-    labels, proxy_faces = cluster_mesh(where, faces, cfg.max_vertices)
+    labels, proxy_faces, chosen = proxy_mesh(where, faces, cfg.max_vertices, cfg.proxy_tolerance)
     count = int(labels.max()) + 1
     proxy_warped = cluster_means(labels, warped)
     proxy_rest = None if rest is None else cluster_means(labels, where)
@@ -758,6 +767,7 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     displacement = np.linalg.norm(offsets, axis=1)
     diagnostics.update(
         proxy={"vertices": count, "faces": int(len(proxy_faces)), "of_vertices": int(len(warped)),
+               "deviation": chosen["deviation"], "tries": chosen["tries"],
                "seconds": build_seconds + time.perf_counter() - t0},
         mean_displacement=float(displacement.mean()), max_displacement=float(displacement.max()),
         seconds=diagnostics["seconds"] + build_seconds + time.perf_counter() - t0)

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["KNNResult", "knn", "nn_sq_dists", "kdtree"]
+__all__ = ["KNNResult", "knn", "nn_sq_dists", "kdtree", "worker_threads"]
 
 # Largest chunk × N working matrix of the torch path, in elements.
 _MAX_BLOCK = 2**25
@@ -128,6 +128,12 @@ def _knn_idx_torch(query: torch.Tensor, points: torch.Tensor, k: int, chunk: int
     return torch.cat(out)
 
 
+def worker_threads() -> int:
+    """Threads for GIL-free numpy and scipy work (tree queries' ``workers``, batched SVDs): torch's intra-op setting
+    (``OMP_NUM_THREADS``, ``torch.set_num_threads``), so a user's limit holds."""
+    return max(1, int(torch.get_num_threads()))
+
+
 def kdtree(points: np.ndarray):
     """scipy's ``cKDTree`` over ``points`` (N, D), unbalanced and non-compact: faster to build, and its queries were
     up to 8x faster on a midpoint-subdivided 1.35 M-vertex mesh. The one place this project builds its trees."""
@@ -140,6 +146,6 @@ def _knn_idx_kdtree(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.
     """(P, k) int64 indices from scipy's cKDTree (built on ``points``, float64)."""
     pts = points.detach().cpu().to(torch.float64).numpy()
     qry = query.detach().cpu().to(torch.float64).numpy()
-    _, idx = kdtree(pts).query(qry, k=k, workers=-1)
+    _, idx = kdtree(pts).query(qry, k=k, workers=worker_threads())
     idx = np.asarray(idx, dtype=np.int64).reshape(qry.shape[0], k)
     return torch.from_numpy(idx).to(query.device)

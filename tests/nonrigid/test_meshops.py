@@ -190,3 +190,35 @@ def test_cluster_means_against_a_loop():
     want = np.stack([values[labels == k].mean(axis=0) for k in range(7)])
     np.testing.assert_allclose(cluster_means(labels, values), want, atol=1e-12)
     np.testing.assert_allclose(cluster_means(labels, values[:, 0]), want[:, 0], atol=1e-12)
+
+
+def test_proxy_mesh_is_the_first_clustering_within_the_tolerance():
+    """proxy_mesh: the deviation it reports is the mean vertex-to-proxy surface distance over the diagonal; a proxy
+    within the tolerance at the first (quarter) try is kept, else it grows until it is within it, and a tolerance
+    no proxy reaches ends at max_vertices."""
+    from nonrigid.meshops import PROXY_SAMPLE, cluster_means, cluster_mesh, proxy_mesh
+
+    box = trimesh.creation.box(extents=(1.0, 0.6, 0.3))
+    for _ in range(4):  # 1 538 vertices
+        box = box.subdivide()
+    verts, faces = np.asarray(box.vertices), np.asarray(box.faces)
+    assert len(verts) < PROXY_SAMPLE
+    labels, proxy_faces, info = proxy_mesh(verts, faces, 1200, tolerance=1e-2)
+    assert [t["asked"] for t in info["tries"]] == [300] and info["deviation"] <= 1e-2
+    again_labels, again_faces = cluster_mesh(verts, faces, 300)
+    np.testing.assert_array_equal(labels, again_labels)
+    diagonal = np.linalg.norm(verts.max(0) - verts.min(0))
+    direct = surface_distance(verts, cluster_means(labels, verts), again_faces).mean() / diagonal
+    assert info["deviation"] == pytest.approx(direct, rel=1e-12)  # every vertex is measured below PROXY_SAMPLE
+
+    sphere = trimesh.creation.icosphere(subdivisions=5)  # 10 242 vertices
+    verts, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    _, _, coarse = proxy_mesh(verts, faces, 8000, tolerance=1.0)
+    assert len(coarse["tries"]) == 1 and coarse["tries"][0]["asked"] == 2000
+    _, _, fine = proxy_mesh(verts, faces, 8000, tolerance=0.3 * coarse["deviation"])
+    assert len(fine["tries"]) >= 2 and fine["deviation"] <= 0.3 * coarse["deviation"]
+    assert all(a["asked"] < b["asked"] for a, b in zip(fine["tries"], fine["tries"][1:]))
+    _, _, capped = proxy_mesh(verts, faces, 3000, tolerance=1e-9)
+    assert capped["tries"][-1]["asked"] == 3000 and capped["deviation"] > 1e-9
+    _, _, direct_cap = proxy_mesh(verts, faces, 3000, tolerance=0.0)
+    assert [t["asked"] for t in direct_cap["tries"]] == [3000]
