@@ -43,10 +43,11 @@ class NDPConfig:
     """Per-level motion: "se3" (x' = R x + t), "sim3" (x' = s R x + t, s = 1 + scale·head) or "flow" (x' = x + t)."""
     rotation_eps: float = 1e-4
     """Below this rotation angle (rad) Rodrigues uses its Taylor series (no division by zero at theta = 0)."""
-    warp_chunk: int = 4096
-    """Points per chunk when warping arbitrary clouds, bounding memory (activations are chunk x width). 4096 keeps
-    a level's activations (2 MB) in cache: warping 100 000 points through 10 levels took 1.3-1.7 s on one CPU
-    thread against 4.7 s with chunks of 65 536 (the earlier default), on the 2-core dev box under load."""
+    warp_chunk: int = 16384
+    """Points per chunk when warping arbitrary clouds, bounding memory (activations are chunk x width, 8 MB here).
+    On the 2-core dev box, warping 400 000 points through 9 levels without autograd took 1.53 s in chunks of
+    16 384, 1.87 s in chunks of 4 096 (the earlier default) and 2.09 s in chunks of 32 768 (best of 4, idle);
+    chunks of 65 536 had taken 3x as long as 4 096 under load (they leave the cache)."""
 
     # --- optimiser ---------------------------------------------------------------------------
     lr: float = 0.01

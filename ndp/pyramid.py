@@ -85,6 +85,8 @@ class NDPLevel(nn.Module):
 
     def move(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
         """The level's motion of points: (P, 3) given their encoding code: (P, 6) -> (P, 3)."""
+        if not torch.is_grad_enabled():
+            return self._move_no_grad(points, code)
         h = torch.relu(self.input(code))
         for layer in self.hidden:
             h = torch.relu(layer(h))  # (P, width)
@@ -96,6 +98,22 @@ class NDPLevel(nn.Module):
         if self.motion == "sim3":
             moved = (1.0 + self.output_scale * self.scale_head(h)) * moved
         return moved + trans
+
+    def _move_no_grad(self, points: torch.Tensor, code: torch.Tensor) -> torch.Tensor:
+        """:meth:`move` without autograd (warping a dense mesh): the same products with the ReLUs in place and the
+        heads as one (width → 3, 6 or 7) product (with larger chunks, ``bench --only ndp_warp`` times both)."""
+        h = torch.addmm(self.input.bias, code, self.input.weight.t()).relu_()
+        for layer in self.hidden:
+            h = torch.addmm(layer.bias, h, layer.weight.t()).relu_()
+        heads = [self.trans_head] + [head for head in (self.rot_head, self.scale_head) if head is not None]
+        out = torch.addmm(torch.cat([head.bias for head in heads]), h,
+                          torch.cat([head.weight for head in heads]).t()).mul_(self.output_scale)
+        if self.motion == "flow":
+            return points + out
+        moved = rotate_axis_angle(out[:, 3:6], points, self.rotation_eps)
+        if self.motion == "sim3":
+            moved = (1.0 + out[:, 6:7]) * moved
+        return moved + out[:, :3]
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points: (P, 3) -> (P, 3), x' = R(v)·x + τ (SE(3)); see :meth:`move`."""

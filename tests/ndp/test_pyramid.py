@@ -179,3 +179,32 @@ def test_init_kwargs_are_the_plain_config():
     assert kwargs == cfg.to_dict()
     assert all(isinstance(v, (int, float, str, bool, type(None))) for v in kwargs.values())
     assert NeuralDeformationPyramid(**kwargs).config == cfg
+
+
+@pytest.mark.parametrize("motion", ["se3", "sim3", "flow"])
+def test_the_no_grad_path_equals_the_layer_by_layer_one(motion):
+    """NDPLevel.move without autograd (fused heads, in-place ReLUs) against the autograd path written out here with
+    nn.Linear calls, in double precision, for every motion kind."""
+    pyramid = NeuralDeformationPyramid(NDPConfig(levels=3, width=16, motion=motion)).double()
+    _randomise(pyramid, scale=0.5)
+    pts = torch.randn(300, 3, dtype=torch.float64)
+    want = pts - pyramid.src_mean
+    for level in pyramid.levels:
+        h = torch.relu(level.input(level.encode(want)))
+        for layer in level.hidden:
+            h = torch.relu(layer(h))
+        trans = level.output_scale * level.trans_head(h)
+        if motion == "flow":
+            want = want + trans
+            continue
+        moved = rotate_axis_angle(level.output_scale * level.rot_head(h), want, level.rotation_eps)
+        if motion == "sim3":
+            moved = (1.0 + level.output_scale * level.scale_head(h)) * moved
+        want = moved + trans
+    want = want + pyramid.tgt_mean
+    with torch.no_grad():
+        fast = pyramid.warp(pts)
+    assert (fast - pts).abs().max() > 1e-3  # the levels move the points
+    torch.testing.assert_close(fast, want, rtol=0, atol=1e-12)
+    with torch.enable_grad():
+        torch.testing.assert_close(pyramid.warp(pts), want, rtol=0, atol=1e-12)
