@@ -109,7 +109,8 @@ def check_geometry(path: object, points: np.ndarray, label: str = "") -> None:
         raise InputError(path, f"{what}coordinates reach {largest:.3g}, beyond the limit of {MAX_ABS_COORDINATE:.0e} "
                                "in magnitude (metres expected; corrupted values or wrong units?)")
     centred = points.astype(np.float64) - points.astype(np.float64).mean(axis=0)
-    spreads = np.linalg.svd(centred, compute_uv=False) / np.sqrt(len(points))  # RMS spread per principal axis
+    # RMS spread per principal axis, largest first: the singular values of centred / √N, from the 3 × 3 covariance
+    spreads = np.sqrt(np.clip(np.linalg.eigvalsh(centred.T @ centred / len(points))[::-1], 0.0, None))
     if spreads[0] <= max(MIN_SPREAD, COINCIDENT_RELATIVE * largest):
         raise InputError(path, f"{what}all {len(points)} points lie within {spreads[0]:.3g} m of one another: "
                                "no deformation is defined for a single point")
@@ -503,11 +504,16 @@ def load_pair(
                          "a 4DMatch .npz holds a whole pair: pass it with --pair")
     from .progress import bar
 
+    from concurrent.futures import ThreadPoolExecutor
+
     caught: list[str] = []
-    with collect_warnings(caught), bar(desc="load", total=2, unit="file") as progress:
+    with collect_warnings(caught), bar(desc="load", total=2, unit="file") as progress, ThreadPoolExecutor(1) as pool:
+        # the target is parsed beside the source (much of a large file's parsing and checking is GIL-free numpy);
+        # a bad source is still the error reported first
+        pending = pool.submit(read_geometry, target)
         src_geo = read_geometry(source)
         progress.update()
-        tgt_geo = read_geometry(target)
+        tgt_geo = pending.result()
         progress.update()
     same_topology = (
         src_geo.mesh is not None and tgt_geo.mesh is not None

@@ -229,14 +229,19 @@ def _preview_data(src, tgt, warped, src_faces, tgt_faces, errors, size, error_ra
             raise ValueError(f"errors must be (N,) = ({src_np.shape[0]},), got {tuple(_numpy(errors).shape)}")
     err_all = note = None
     num_src, num_tgt = src_np.shape[0], tgt_np.shape[0]
-    if max_points is not None and num_src > max_points:
-        reduce, src_f = _decimate(src_np, src_f, max_points)
-        src_np, warped_np = reduce(src_np), reduce(warped_np)
-        if err_m is not None:
-            err_all, err_m = err_m * 1000.0, reduce(err_m)
-    if max_points is not None and num_tgt > max_points:
-        reduce, tgt_f = _decimate(tgt_np, tgt_f, max_points)
-        tgt_np = reduce(tgt_np)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:  # the target decimated beside the source (GIL-free numpy passes)
+        pending = (pool.submit(_decimate, tgt_np, tgt_f, max_points)
+                   if max_points is not None and num_tgt > max_points else None)
+        if max_points is not None and num_src > max_points:
+            reduce, src_f = _decimate(src_np, src_f, max_points)
+            src_np, warped_np = reduce(src_np), reduce(warped_np)
+            if err_m is not None:
+                err_all, err_m = err_m * 1000.0, reduce(err_m)
+        if pending is not None:
+            reduce, tgt_f = pending.result()
+            tgt_np = reduce(tgt_np)
     if (num_src, num_tgt) != (src_np.shape[0], tgt_np.shape[0]):
         note = (f"drawn reduced: {_count(src_np.shape[0])} of {_count(num_src)} source,\n"
                 f"{_count(tgt_np.shape[0])} of {_count(num_tgt)} target points")
