@@ -723,6 +723,13 @@ def refine_arap(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
     return refined, diagnostics
 
 
+PROXY_BLEND_NEIGHBOURS = 8
+"""Proxy vertices whose offsets :func:`refine_mesh` blends onto each vertex (modified Shepard weights,
+:func:`nonrigid.flow.shepard_interpolate`). On the 1.35 M-vertex subdivided cactus through its 10 449-vertex proxy
+the refined mesh had 39 folded triangles (NDP's own warp: 41) against 6 243 with the 4-nearest inverse-distance
+blend used before, whose field jumps where the 4 nearest change; median surface distance 0.211 against 0.228 mm."""
+
+
 def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarray, target_points: np.ndarray,
                 target_faces: Optional[np.ndarray] = None, landmark_idx: Optional[np.ndarray] = None,
                 landmark_points: Optional[np.ndarray] = None,
@@ -731,13 +738,13 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
 
     The proxy (:func:`nonrigid.meshops.proxy_mesh` of the rest mesh, within ``cfg.proxy_tolerance``) has at its
     vertices the mean rest and warped positions of their clusters; a landmark moves its cluster so that its own vertex
-    would land. The refined proxy's offsets (refined − warped) reach every vertex by inverse-distance weights over its
-    4 nearest proxy vertices in the rest shape (the source; the warped mesh with ``rest: warped``), the blend
-    :class:`RefinedDeformation` uses.
+    would land. The refined proxy's offsets (refined − warped) reach every vertex by modified Shepard weights over its
+    :data:`PROXY_BLEND_NEIGHBOURS` nearest proxy vertices in the rest shape (the source; the warped mesh with
+    ``rest: warped``), a field without the jumps of a k-nearest inverse-distance blend.
     Same arguments and returns as :func:`refine_arap`; the diagnostics then have ``proxy`` {vertices, faces,
     of_vertices, deviation, tries, seconds} and the displacement figures of every vertex.
     """
-    from .flow import idw_interpolate
+    from .flow import shepard_interpolate
     from .meshops import cluster_means, proxy_mesh
 
     cfg = cfg or ArapConfig()
@@ -761,8 +768,7 @@ def refine_mesh(rest: Optional[np.ndarray], warped: np.ndarray, faces: np.ndarra
                                              lm_idx, lm_pts, cfg)
     t0 = time.perf_counter()
     anchors = proxy_warped if rest is None else proxy_rest
-    offsets = idw_interpolate(torch.from_numpy(where), torch.from_numpy(anchors),
-                              torch.from_numpy(refined_proxy - proxy_warped), k=4, radius=None, min_dist=1e-12).numpy()
+    offsets = shepard_interpolate(where, anchors, refined_proxy - proxy_warped, k=PROXY_BLEND_NEIGHBOURS)
     refined = warped + offsets
     displacement = np.linalg.norm(offsets, axis=1)
     diagnostics.update(

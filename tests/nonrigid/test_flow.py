@@ -108,3 +108,42 @@ def test_shape_errors():
         idw_interpolate(torch.zeros(2, 3), torch.zeros(4, 3), torch.zeros(3, 3))
     with pytest.raises(ValueError, match=r"\(2, 2\)"):
         idw_interpolate(torch.zeros(2, 2), torch.zeros(4, 3), torch.zeros(4, 3))
+
+
+def _shepard_slow(query, anchors, values, k):
+    """The modified Shepard formula written out per query point."""
+    import numpy as np
+
+    out = []
+    for q in query:
+        d = np.linalg.norm(anchors - q, axis=1)
+        order = np.argsort(d, kind="stable")
+        near, radius = order[:k], d[order[k]]
+        if d[near[0]] <= 1e-12:
+            out.append(values[near[0]])
+            continue
+        w = np.clip(radius - d[near], 0, None) / (radius * d[near])
+        out.append((w[:, None] * values[near]).sum(0) / w.sum())
+    return np.array(out)
+
+
+def test_shepard_interpolate_against_its_formula_exact_on_anchors_and_continuous():
+    import numpy as np
+
+    from nonrigid.flow import shepard_interpolate
+
+    rng = np.random.default_rng(0)
+    anchors = rng.uniform(-1, 1, size=(60, 3))
+    values = rng.normal(size=(60, 2))
+    query = rng.uniform(-1, 1, size=(200, 3))
+    np.testing.assert_allclose(shepard_interpolate(query, anchors, values, k=8),
+                               _shepard_slow(query, anchors, values, 8), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(shepard_interpolate(anchors, anchors, values, k=8), values, atol=1e-12)
+    np.testing.assert_allclose(shepard_interpolate(query, anchors, np.full((60, 1), 3.5), k=8), 3.5, atol=1e-12)
+    # along a fine line the field changes by O(step) everywhere (the 4-nearest IDW jumps where its set changes)
+    line = np.linspace([-0.9, -0.9, -0.9], [0.9, 0.9, 0.9], 20001)
+    steps = np.abs(np.diff(shepard_interpolate(line, anchors, values, k=8), axis=0)).max()
+    jumps = np.abs(np.diff(idw_interpolate(torch.from_numpy(line), torch.from_numpy(anchors),
+                                           torch.from_numpy(values), k=4, radius=None).numpy(), axis=0)).max()
+    assert steps < 0.05 < jumps, (steps, jumps)
+    assert shepard_interpolate(query, anchors[:1], values[:1]).tolist() == [values[0].tolist()] * len(query)

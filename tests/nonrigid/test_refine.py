@@ -278,6 +278,9 @@ def test_a_large_sphere_is_refined_through_a_proxy_onto_the_ellipsoid():
     extent = np.linalg.norm(verts.max(0) - verts.min(0))
     # every vertex moved by the interpolated offsets: 10x nearer than the start, within 2e-3 of the extent
     assert after.mean() < 0.1 * before.mean() and after.mean() < 2e-3 * extent, (before.mean(), after.mean())
+    from nonrigid.meshops import folded_faces
+
+    assert folded_faces(verts, refined, faces).sum() == 0  # the blended offsets fold no triangle
     # at or below the bound it is refine_arap itself
     exact, exact_info = refine_mesh(verts, verts, faces, np.asarray(scan.vertices), np.asarray(scan.faces),
                                     cfg=ArapConfig(max_vertices=len(verts)))
