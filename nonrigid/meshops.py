@@ -73,8 +73,9 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> 
     else twice the triangle's area long."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    a = v[f[:, 0]]
-    b, c = v[f[:, 1]] - a, v[f[:, 2]] - a
+    corners = np.ascontiguousarray(f.T)  # np.take of contiguous index rows: a third of v[f[:, i]]'s time at 2.7 M
+    a = np.take(v, corners[0], axis=0)
+    b, c = np.take(v, corners[1], axis=0) - a, np.take(v, corners[2], axis=0) - a
     cross = np.empty_like(b)  # b × c per component: 0.085 s on 2.7 M triangles, np.cross 0.11-0.29 s
     np.multiply(b[:, 1], c[:, 2], out=cross[:, 0])
     cross[:, 0] -= b[:, 2] * c[:, 1]
@@ -202,7 +203,9 @@ def surface_distance(points: np.ndarray, target_vertices: np.ndarray, target_fac
     return np.minimum(out, near_dist)
 
 
-def _closest_rotations(mats: np.ndarray) -> np.ndarray:
+def _closest_rotations_svd(mats: np.ndarray) -> np.ndarray:
+    """U diag(1, 1, det(U Vᵀ)) Vᵀ from LAPACK's SVD of each (N, 3, 3) matrix: the reference the Jacobi path is
+    tested against, and its fallback."""
     u, _, vt = np.linalg.svd(mats)
     rot = u @ vt
     flip = np.linalg.det(rot) < 0
@@ -212,24 +215,91 @@ def _closest_rotations(mats: np.ndarray) -> np.ndarray:
     return rot
 
 
+JACOBI_SWEEPS = 4
+"""Cyclic Jacobi sweeps of :func:`_closest_rotations` (3 plane rotations each); rows whose off-diagonal part is not
+below 1e-10 of the trace afterwards go to the SVD."""
+
+
+def _closest_rotations(mats: np.ndarray, rank_tol: float = 1e-6) -> np.ndarray:
+    """The closest rotations of (N, 3, 3) matrices M, elementwise over the batch (no per-matrix LAPACK call).
+
+    Cyclic Jacobi on S = MᵀM gives V and σ² (:data:`JACOBI_SWEEPS` sweeps); with v1, v2 the two leading right
+    singular vectors, u1 = M v1 / ‖M v1‖ and u2 the normalised part of M v2 orthogonal to u1,
+    R = u1 v1ᵀ + u2 v2ᵀ + (u1 × u2)(v1 × v2)ᵀ = U diag(1, 1, det(U Vᵀ)) Vᵀ, which needs no third singular
+    vector (a flat one-ring, σ3 = 0, is exact). Rows of rank below 2 (σ2 ≤ ``rank_tol`` σ1), unconverged or
+    non-finite go to :func:`_closest_rotations_svd`. 1.35 M random matrices: 1.0 s against 3.0 s for the SVD on
+    one core, largest difference 7e-13 (where σ2 ≈ σ3).
+    """
+    mats = np.asarray(mats, dtype=np.float64).reshape(-1, 3, 3)
+    num = len(mats)
+    if num == 0:
+        return mats.copy()
+    m = [mats[:, i // 3, i % 3] for i in range(9)]  # m[3 i + j] = M_ij
+    sym = {(j, k): m[j] * m[k] + m[3 + j] * m[3 + k] + m[6 + j] * m[6 + k] for j in range(3) for k in range(j, 3)}
+    vec = [[np.full(num, float(i == j)) for j in range(3)] for i in range(3)]  # vec[i][j] = V_ij
+
+    def key(p: int, q: int) -> tuple:
+        return (p, q) if p <= q else (q, p)
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for _ in range(JACOBI_SWEEPS):
+            for p, q in ((0, 1), (0, 2), (1, 2)):  # the rotation in the (p, q) plane that zeroes S_pq
+                r = 3 - p - q
+                spq, spp, sqq = sym[p, q], sym[p, p], sym[q, q]
+                active = spq != 0
+                theta = (sqq - spp) / (2.0 * np.where(active, spq, 1.0))
+                t = np.where(active, np.copysign(1.0, theta) / (np.abs(theta) + np.sqrt(1.0 + theta * theta)), 0.0)
+                t = np.where(np.isfinite(t), t, 0.0)  # |θ| overflowed: S_pq is negligible
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = t * c
+                spr, sqr = sym[key(p, r)], sym[key(q, r)]
+                sym[p, p], sym[q, q], sym[p, q] = spp - t * spq, sqq + t * spq, np.zeros(num)
+                sym[key(p, r)], sym[key(q, r)] = c * spr - s * sqr, s * spr + c * sqr
+                for i in range(3):
+                    vp, vq = vec[i][p], vec[i][q]
+                    vec[i][p], vec[i][q] = c * vp - s * vq, s * vp + c * vq
+        eig = np.stack([sym[0, 0], sym[1, 1], sym[2, 2]], axis=1)
+        order = np.argsort(-eig, axis=1)
+        v_all = np.stack([np.stack(vec[i], axis=1) for i in range(3)], axis=1)  # (N, 3, 3), columns = vectors
+        v_all = np.take_along_axis(v_all, order[:, None, :], axis=2)
+        v1, v2 = v_all[:, :, 0], v_all[:, :, 1]
+        a1 = np.einsum("nij,nj->ni", mats, v1)
+        a2 = np.einsum("nij,nj->ni", mats, v2)
+        n1 = np.linalg.norm(a1, axis=1)
+        u1 = a1 / n1[:, None]
+        a2 -= np.einsum("ni,ni->n", u1, a2)[:, None] * u1
+        n2 = np.linalg.norm(a2, axis=1)
+        u2 = a2 / n2[:, None]
+        rot = (u1[:, :, None] * v1[:, None, :] + u2[:, :, None] * v2[:, None, :]
+               + np.cross(u1, u2)[:, :, None] * np.cross(v1, v2)[:, None, :])
+        off = np.abs(sym[0, 1]) + np.abs(sym[0, 2]) + np.abs(sym[1, 2])
+        converged = off <= 1e-10 * np.abs(eig).sum(axis=1)
+        bad = ~(converged & (n2 > rank_tol * n1) & np.isfinite(rot).all(axis=(1, 2)))
+    if bad.any():
+        rot[bad] = _closest_rotations_svd(mats[bad])
+    return rot
+
+
 ROTATION_CHUNK = 16_384
-"""Matrices per task when :func:`closest_rotations` spreads a batch over threads (numpy's SVD releases the GIL:
-1.35 M matrices took 3.1 s on one core and 1.4 s on two)."""
+"""Matrices per task of :func:`closest_rotations`: the Jacobi passes stay in cache, and a batch above two chunks is
+spread over threads (numpy's elementwise loops release the GIL)."""
 
 
 def closest_rotations(mats: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U Vᵀ of its SVD, the sign of the last singular
-    vector flipped where that would be a reflection. Batches above ``2 · ROTATION_CHUNK`` are split over
-    :func:`~nonrigid.ops.knn.worker_threads` threads."""
+    """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U diag(1, 1, det(U Vᵀ)) Vᵀ of its SVD, computed
+    without a per-matrix LAPACK call (:func:`_closest_rotations`, tested against :func:`_closest_rotations_svd`).
+    Batches above ``2 · ROTATION_CHUNK`` are split over :func:`~nonrigid.ops.knn.worker_threads` threads."""
     from .ops.knn import worker_threads
 
     mats = np.asarray(mats, dtype=np.float64)
     threads = worker_threads()
-    if threads == 1 or len(mats) < 2 * ROTATION_CHUNK:
+    if len(mats) <= ROTATION_CHUNK:
         return _closest_rotations(mats)
+    pieces = [mats[start:start + ROTATION_CHUNK] for start in range(0, len(mats), ROTATION_CHUNK)]
+    if threads == 1:
+        return np.concatenate([_closest_rotations(piece) for piece in pieces])
     from concurrent.futures import ThreadPoolExecutor
 
-    pieces = [mats[start:start + ROTATION_CHUNK] for start in range(0, len(mats), ROTATION_CHUNK)]
     with ThreadPoolExecutor(min(threads, len(pieces))) as pool:
         return np.concatenate(list(pool.map(_closest_rotations, pieces)))
 
@@ -249,8 +319,9 @@ def one_ring_rotations(rest: np.ndarray, current: np.ndarray, edges: np.ndarray,
     block = 1 << 18
     for start in range(0, len(edges), block):  # blocks of edges: the (E, 9) outer products never exist at once
         part = edges[start:start + block]
-        e_rest = rest[part[:, 0]] - rest[part[:, 1]]
-        e_cur = current[part[:, 0]] - current[part[:, 1]]
+        ends = np.ascontiguousarray(part.T)
+        e_rest = np.take(rest, ends[0], axis=0) - np.take(rest, ends[1], axis=0)
+        e_cur = np.take(current, ends[0], axis=0) - np.take(current, ends[1], axis=0)
         if weights is not None:
             e_cur *= weights[start:start + block, None]
         outer = (e_cur[:, :, None] * e_rest[:, None, :]).reshape(-1, 9)  # the same for both directions of an edge
@@ -304,8 +375,9 @@ def edge_distortion(src_vertices: np.ndarray, warped_vertices: np.ndarray, edges
     src = np.asarray(src_vertices, dtype=np.float64)
     warped = np.asarray(warped_vertices, dtype=np.float64)
     edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    before = np.linalg.norm(src[edges[:, 0]] - src[edges[:, 1]], axis=1)
-    after = np.linalg.norm(warped[edges[:, 0]] - warped[edges[:, 1]], axis=1)
+    ends = np.ascontiguousarray(edges.T)
+    before = np.linalg.norm(np.take(src, ends[0], axis=0) - np.take(src, ends[1], axis=0), axis=1)
+    after = np.linalg.norm(np.take(warped, ends[0], axis=0) - np.take(warped, ends[1], axis=0), axis=1)
     keep = before > 0
     return np.abs(after[keep] / before[keep] - 1.0)
 

@@ -222,3 +222,28 @@ def test_proxy_mesh_is_the_first_clustering_within_the_tolerance():
     assert capped["tries"][-1]["asked"] == 3000 and capped["deviation"] > 1e-9
     _, _, direct_cap = proxy_mesh(verts, faces, 3000, tolerance=0.0)
     assert [t["asked"] for t in direct_cap["tries"]] == [3000]
+
+
+def test_jacobi_closest_rotations_against_the_svd_on_hard_cases():
+    """The elementwise Jacobi path against LAPACK's SVD: generic, flat (rank 2), nearly flat, rank 1 and zero
+    (the SVD fallback), reflections, and scales from 1e-8 to 1e8; every result a proper rotation."""
+    from nonrigid.meshops import _closest_rotations, _closest_rotations_svd
+
+    rng = np.random.default_rng(5)
+    generic = rng.normal(size=(500, 3, 3))
+    flat = rng.normal(size=(100, 3, 3))
+    flat[:, 2, :] = 0.0  # a planar one-ring: no third direction
+    nearly = rng.normal(size=(100, 3, 3)) * np.array([1.0, 1.0, 1e-9])
+    rank1 = np.einsum("ni,nj->nij", rng.normal(size=(20, 3)), rng.normal(size=(20, 3)))
+    orthogonal = np.linalg.qr(rng.normal(size=(50, 3, 3)))[0]  # half of them reflections
+    scaled = rng.normal(size=(100, 3, 3)) * np.repeat([1e-8, 1e8], 50)[:, None, None]
+    mats = np.concatenate([generic, flat, nearly, rank1, np.zeros((2, 3, 3)), orthogonal, scaled])
+    got, want = _closest_rotations(mats), _closest_rotations_svd(mats)
+    # where σ2 ≈ σ3 the closest rotation is ill-conditioned; compare the objective tr(Rᵀ M) there too
+    np.testing.assert_allclose(np.einsum("nij,nij->n", got, mats), np.einsum("nij,nij->n", want, mats),
+                               rtol=1e-10, atol=1e-300)
+    sv = np.linalg.svd(mats, compute_uv=False)
+    separated = (sv[:, 1] - sv[:, 2]) > 1e-3 * sv[:, 0]
+    np.testing.assert_allclose(got[separated], want[separated], atol=1e-9)
+    np.testing.assert_allclose(np.einsum("nki,nkj->nij", got, got), np.broadcast_to(np.eye(3), got.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(got), 1.0, atol=1e-12)
