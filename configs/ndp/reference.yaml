@@ -16,7 +16,7 @@
 #   output_scale: 0.001
 #   motion: se3
 #   rotation_eps: 0.0001
-#   warp_chunk: 4096
+#   warp_chunk: 16384
 #   lr: 0.01
 #   max_iters: 500
 #   stop_loss: 0.0001
