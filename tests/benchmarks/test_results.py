@@ -367,3 +367,18 @@ def test_sections_measured_with_other_weights_are_named_in_a_warning():
     assert len(lines) == 1 and "section(s) 4dmatch were measured with other weights" in lines[0]
     sections["4dmatch"]["weights_sha256"] = "aaaaaaaaaaaa"
     assert _warnings(weights, None, sections) == []
+
+
+def test_standard_errors_over_pairs_and_their_cells():
+    """± on the page: sample standard deviation / √n over the pairs with a value, none below two pairs."""
+    from benchmarks.results import _cell, _standard_errors, _summary_of
+
+    rows = [{"EPE": 0.01, "IR": 40.0}, {"EPE": 0.03, "IR": None}, {"EPE": 0.05, "IR": 60.0}]
+    se = _standard_errors(rows)
+    assert se["EPE"] == pytest.approx(0.02 / math.sqrt(3))  # stdev of 0.01, 0.03, 0.05 is 0.02
+    assert se["IR"] == pytest.approx(math.sqrt(200.0) / math.sqrt(2))
+    assert "NFMR" not in se and _standard_errors(rows[:1]) == {}
+    summary = _summary_of([{"status": "ok", "setting": "a", **r} for r in rows])
+    assert summary["se"] == se
+    assert _cell(summary, "EPE", "m") == f"0.0300 ±{0.02 / math.sqrt(3):.4f}"
+    assert _cell({"IR": 50.0}, "IR") == "50.00"
