@@ -281,14 +281,15 @@ def _closest_rotations(mats: np.ndarray, rank_tol: float = 1e-6) -> np.ndarray:
 
 
 ROTATION_CHUNK = 16_384
-"""Matrices per task of :func:`closest_rotations`: the Jacobi passes stay in cache, and a batch above two chunks is
+"""Matrices per task of :func:`closest_rotations`: the Jacobi passes stay in cache, and a batch of more than one chunk is
 spread over threads (numpy's elementwise loops release the GIL)."""
 
 
 def closest_rotations(mats: np.ndarray) -> np.ndarray:
     """(N, 3, 3) the rotation nearest (Frobenius) to each matrix: U diag(1, 1, det(U Vᵀ)) Vᵀ of its SVD, computed
     without a per-matrix LAPACK call (:func:`_closest_rotations`, tested against :func:`_closest_rotations_svd`).
-    Batches above ``2 · ROTATION_CHUNK`` are split over :func:`~nonrigid.ops.knn.worker_threads` threads."""
+    Batches above ``ROTATION_CHUNK`` are done in chunks of that many, spread over
+    :func:`~nonrigid.ops.knn.worker_threads` threads."""
     from .ops.knn import worker_threads
 
     mats = np.asarray(mats, dtype=np.float64)

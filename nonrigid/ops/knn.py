@@ -129,14 +129,17 @@ def _knn_idx_torch(query: torch.Tensor, points: torch.Tensor, k: int, chunk: int
 
 
 def worker_threads() -> int:
-    """Threads for GIL-free numpy and scipy work (tree queries' ``workers``, batched SVDs): torch's intra-op setting
-    (``OMP_NUM_THREADS``, ``torch.set_num_threads``), so a user's limit holds."""
+    """Threads for GIL-free numpy and scipy work (tree queries' ``workers``, the chunks of
+    :func:`nonrigid.meshops.closest_rotations`): torch's intra-op setting (``OMP_NUM_THREADS``,
+    ``torch.set_num_threads``), so a user's limit holds."""
     return max(1, int(torch.get_num_threads()))
 
 
 def kdtree(points: np.ndarray):
     """scipy's ``cKDTree`` over ``points`` (N, D), unbalanced and non-compact: faster to build, and its queries were
-    up to 8x faster on a midpoint-subdivided 1.35 M-vertex mesh. The one place this project builds its trees."""
+    up to 8x faster on a midpoint-subdivided 1.35 M-vertex mesh. The tree of the k-NN, the surface distance and the
+    refinement's target and proxy passes (a few small trees elsewhere, over clouds of thousands of points, are
+    still scipy's default)."""
     from scipy.spatial import cKDTree
 
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
