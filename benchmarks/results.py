@@ -62,6 +62,7 @@ from nonrigid.evaluation import identity_metrics_or_none, read_results
 from nonrigid.fsutil import append_jsonl, file_sha256, to_plain, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.pipeline import EvalConfig, correspondence_metrics
+from nonrigid.types import Correspondences
 
 __all__ = [
     "SECTIONS",
@@ -155,6 +156,14 @@ def pipeline_row_specs(weights: Path, ndp_options: dict, *, with_gt: bool = True
     if lepard_file is not None:
         rows.append(PipelineRowSpec("lepard-file+ndp", "Lepard (released prediction) + NDP",
                                     {"name": "lepard-file", "path": str(lepard_file)}, ndp))
+        rows.append(PipelineRowSpec("lepard-file+lndp", "Lepard (released prediction) + LNDP",
+                                    {"name": "lepard-file", "path": str(lepard_file)},
+                                    {**ndp, "preset": "lndp"}))
+        # a diagnostic of the default's annealing on large motions (docs/PRUNING.md), not a chosen setting
+        rows.append(PipelineRowSpec("lepard-file+ndp-decay0.7",
+                                    "Lepard (released prediction) + NDP, landmark_scale_decay 0.7 (diagnostic)",
+                                    {"name": "lepard-file", "path": str(lepard_file)},
+                                    {**ndp, "landmark_scale_decay": 0.7}))
     # 1000 points per cloud: CPD's E-step and M×M solve grow with the square / cube of the subsample
     rows.append(PipelineRowSpec("cpd", "CPD (rigid, then non-rigid; 1000 points)", {"name": "none"},
                                 {"name": "cpd", "samples": 1000}))
@@ -486,12 +495,13 @@ def _defaults_digest() -> str:
 
 
 def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list[PipelineRowSpec],
-                   keep_flow: tuple[str, ...] = ()) -> list[dict]:
+                   keep_flow: tuple[str, ...] = (), reference: Optional[Correspondences] = None) -> list[dict]:
     """One row per (pair, spec) as ``nonrigid eval`` writes it (metrics, seconds, timings, chamfer, fallback).
 
     A spec whose pipeline cannot be built (e.g. back-end ``cpd`` not installed) gives rows with status
     "unavailable" and the reason. For specs in ``keep_flow`` the predicted flow is saved in the cache
-    (``flows/<key>.npy``) for pictures.
+    (``flows/<key>.npy``) for pictures. With ``reference`` correspondences (one pair: a pair without ground-truth
+    flow), every row also gets :func:`reference_residuals` of its deformation.
     """
     from nonrigid.pipeline import Pipeline, pair_run_seed
 
@@ -499,6 +509,9 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
     for spec in specs:
         keys = {src.name: _pipeline_key(run, dataset, src, spec) for src in pairs}
         cached = {name: run.cache.get(key) for name, key in keys.items()}
+        if reference is not None:  # rows cached before the reference residuals were measured are measured again
+            cached = {name: row if row is None or "reference_median" in row or row.get("status") != "ok" else None
+                      for name, row in cached.items()}
         pipeline = None
         unavailable = None
         if any(v is None for v in cached.values()):
@@ -535,6 +548,8 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
                 row["chamfer_before"] = result.diagnostics.get("chamfer_before")
                 row["chamfer_after"] = result.diagnostics.get("chamfer_after")
                 row["fallback"] = result.diagnostics.get("backend", {}).get("fallback")
+                if reference is not None:
+                    row.update(reference_residuals(result.deformation, reference))
                 if spec.key in keep_flow:
                     flow_dir = run.cache.folder / "flows"
                     flow_dir.mkdir(exist_ok=True)
@@ -554,6 +569,27 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
     return rows
 
 
+REFERENCE_RADIUS = 0.04
+"""A reference correspondence counts as reproduced when the deformation moves its source point within this many
+metres of its target point: the inlier threshold of IR (docs/EVALUATION.md), which is also how far a reference
+match of coarse nodes may itself be from the true motion."""
+
+
+def reference_residuals(deformation, reference: Correspondences) -> dict:
+    """How well ``deformation`` reproduces ``reference`` correspondences (a stand-in for ground-truth flow):
+    ``reference_median`` the median of |deformation(p) − q| over them (m), ``reference_within`` the share (%) within
+    :data:`REFERENCE_RADIUS`, ``reference_count`` how many there are."""
+    from nonrigid.pipeline import warp_points
+
+    with torch.no_grad():
+        src = reference.src_points.to(torch.float32)
+        moved = warp_points(deformation, src)
+        residual = (moved - reference.tgt_points.to(moved)).norm(dim=1).cpu().numpy().astype(np.float64)
+    return {"reference_median": float(np.median(residual)),
+            "reference_within": float(100.0 * (residual < REFERENCE_RADIUS).mean()),
+            "reference_count": int(residual.size)}
+
+
 # ------------------------------------------------------------------------------------------------- aggregation
 def _summary_of(rows: list[dict]) -> dict:
     """Means over pairs (``nonrigid.metrics.aggregate``) with ``eval``'s headline rule: a pipeline row that
@@ -563,7 +599,7 @@ def _summary_of(rows: list[dict]) -> dict:
 
     ok = [r for r in rows if r.get("status") == "ok"]
     keep = ("EPE", "AccS", "AccR", "Outlier", "vis", "occ", "IR", "NFMR", "num_correspondences", "kept", "seconds",
-            "chamfer_before", "chamfer_after")
+            "chamfer_before", "chamfer_after", "reference_median", "reference_within")
     summary = aggregate([{k: r.get(k) for k in keep} for r in ok]) if ok else {}
     as_identity = [r["identity_metrics"] for r in rows if r.get("status") == "error" and r.get("identity_metrics")]
     if as_identity:
@@ -585,7 +621,7 @@ def _summary_of(rows: list[dict]) -> dict:
     return summary
 
 
-SE_KEYS = ("EPE", "AccR", "IR", "NFMR", "chamfer_after")
+SE_KEYS = ("EPE", "AccR", "IR", "NFMR", "chamfer_after", "reference_median", "reference_within")
 """The figures the page gives with their standard error over pairs."""
 
 
@@ -722,7 +758,12 @@ def _run_section(run: _Run, name: str) -> dict:
         lepard = Path(info["lepard_file"]) if info.get("lepard_file") else None
         specs = pipeline_row_specs(run.opts.weights, run.opts.ndp_options, with_gt=False, lepard_file=lepard,
                                    diffpcr_init=run.model().cfg.sampler.init)
-        rows = pipeline_table(run, name, pairs, specs, keep_flow=("diffpcr+ndp",))
+        reference = _moose_reference(lepard)
+        rows = pipeline_table(run, name, pairs, specs, keep_flow=("diffpcr+ndp",), reference=reference)
+        if reference is not None:
+            section["reference"] = {"file": str(lepard), "count": len(reference), "radius_m": REFERENCE_RADIUS,
+                                    "what": "the matches of Lepard's released prediction that its ir_mask flags as "
+                                            "inliers (against the sequence's ground truth)"}
         section["pipeline"] = {"order": [s.key for s in specs], "labels": {s.key: s.label for s in specs},
                                "configs": {s.key: {"matcher": s.matcher, "backend": s.backend} for s in specs},
                                "rows": rows, "summary": _summaries(rows, [s.key for s in specs])}
@@ -821,6 +862,22 @@ def _template_lines(result: dict) -> list[str]:
             if key in figures:
                 lines += [f"![AlienSoldier → Ortiz, {caption}](img/{figures[key]})", ""]
     return lines
+
+
+def _moose_reference(lepard: Optional[Path]) -> Optional[Correspondences]:
+    """The moose pair's stand-in for ground truth: the matches of Lepard's released prediction flagged inliers by its
+    ``ir_mask`` (None without the file or the mask)."""
+    from nonrigid.io import read_lepard_matches
+
+    if lepard is None or not lepard.is_file():
+        return None
+    corr = read_lepard_matches(lepard)
+    mask = corr.meta.get("ir_mask")
+    if mask is None or not mask.any():
+        return None
+    keep = torch.from_numpy(np.asarray(mask, dtype=bool))
+    return Correspondences(corr.src_idx[keep], corr.tgt_idx[keep], corr.src_points[keep], corr.tgt_points[keep],
+                           corr.confidence[keep], {"source": str(lepard)})
 
 
 def _moose_preview(run: _Run, src: PairSource, rows: list[dict]) -> dict:
@@ -1026,7 +1083,8 @@ def check_claims(results: dict) -> list[str]:
         lines += _pipeline_claims(sections, name, "EPE", "<", "m", 4)
         lines += _pipeline_claims(sections, name, "AccR", ">", "%", 2)
     if (sections.get("moose") or {}).get("status") == "ok":
-        lines += _pipeline_claims(sections, "moose", "chamfer_after", "<", "m", 4, label="chamfer after")
+        lines += _pipeline_claims(sections, "moose", "reference_within", ">", "%", 1,
+                                  label="reference matches reproduced (within 0.04 m)")
     template = (sections.get("template") or {})
     if template.get("status") == "ok":
         lines += [f"template fitting, {c['check']}: {'yes' if c['ok'] else 'no'}"
@@ -1107,8 +1165,9 @@ def _pipeline_lines(pipeline: dict, with_gt: bool) -> list[str]:
                  "(chamfer fallbacks) | s / pair | pairs |",
                  "|---|---|---|---|---|---|---|---|---|"]
     else:
-        lines = ["| row | chamfer before (m) | chamfer after (m) | matches → kept (chamfer fallbacks) | s / pair | pairs |",
-                 "|---|---|---|---|---|---|"]
+        lines = ["| row | reference residual, median (m) | reference within 0.04 m (%) | chamfer before (m) | "
+                 "chamfer after (m) | matches → kept (chamfer fallbacks) | s / pair | pairs |",
+                 "|---|---|---|---|---|---|---|---|"]
     for key in pipeline["order"]:
         summary = pipeline["summary"].get(key, {})
         label = pipeline["labels"][key]
@@ -1124,8 +1183,10 @@ def _pipeline_lines(pipeline: dict, with_gt: bool) -> list[str]:
                          f"{_subset_cell(summary, 'occ')} | {_cell(summary, 'IR')} | {_cell(summary, 'NFMR')} | "
                          f"{_kept_cell(summary)} | {_seconds(summary)} | {summary.get('pairs', 0)}{failed} |")
         else:
-            lines.append(f"| {label} | {_cell(summary, 'chamfer_before', 'm')} | {_cell(summary, 'chamfer_after', 'm')}"
-                         f" | {_kept_cell(summary)} | {_seconds(summary)} | {summary.get('pairs', 0)}{failed} |")
+            lines.append(f"| {label} | {_fmt(summary.get('reference_median'), 'm').replace(' m', '')} | "
+                         f"{_fmt(summary.get('reference_within'))} | {_cell(summary, 'chamfer_before', 'm')} | "
+                         f"{_cell(summary, 'chamfer_after', 'm')} | {_kept_cell(summary)} | {_seconds(summary)} | "
+                         f"{summary.get('pairs', 0)}{failed} |")
     return lines
 
 
@@ -1143,8 +1204,20 @@ def _selection_text(name: str, section: dict) -> str:
                 f"(preset 4dmatch, seed = the pair's position 0, 1, ...), both meshes rescaled so that the source's "
                 f"largest side is {info['extent_m']:g} m (the file's is 0.75 m; the synthetic creatures span "
                 f"0.5-2 m). Not used for training.{fails}")
-    return (f"Pair: `{MOOSE_SRC}` → `{MOOSE_TGT}` of `{info['root']}` back-projected with `cam1intr.txt`; no "
-            "ground-truth flow, so the table reports the symmetric L1 chamfer distance (m) before and after.")
+    reference = section.get("reference")
+    text = (f"Pair: `{MOOSE_SRC}` → `{MOOSE_TGT}` of `{info['root']}` back-projected with `cam1intr.txt`; no "
+            "ground-truth flow. The chamfer distance (symmetric, L1, m) before and after is no measure of accuracy "
+            "here: a fit that drags every source point onto the nearest target surface scores best whether or not "
+            "the parts correspond.")
+    if reference:
+        text += (f" The stand-in for ground truth is {reference['what']}: {reference['count']} coarse-node "
+                 "correspondences. *Reference residual* is the median distance between a reference match's target "
+                 "point and where the row's deformation moves its source point, *within* the share of reference "
+                 f"matches reproduced to {reference['radius_m']:g} m (the IR threshold, and about how far a coarse "
+                 "reference match itself may be from the true motion). The two Lepard rows are fitted to these "
+                 "same matches (all of them, inliers and the rest), so for them the figure is a fit residual, not "
+                 "an independent test; for every other row it is.")
+    return text
 
 
 def render_page(results: dict) -> str:

@@ -38,6 +38,7 @@ VALIDATION_ROW = ("as `train` validates: 5 steps, Gaussian start", 5, "gaussian"
 
 NDP_ROWS = (("robust (default), w_cd 0.1", {"preset": "robust"}),
             ("robust, w_cd 0.01", {"preset": "robust", "w_cd": 0.01}),
+            ("robust, landmark_scale_decay 0.7", {"preset": "robust", "landmark_scale_decay": 0.7}),
             ("mixed, w_cd 0.1", {"preset": "mixed"}),
             ("lndp", {"preset": "lndp"}),
             ("no matches (`--matcher none`, chamfer)", None))

@@ -382,3 +382,32 @@ def test_standard_errors_over_pairs_and_their_cells():
     assert summary["se"] == se
     assert _cell(summary, "EPE", "m") == f"0.0300 ±{0.02 / math.sqrt(3):.4f}"
     assert _cell({"IR": 50.0}, "IR") == "50.00"
+
+
+class _Shift:
+    """A deformation that moves every point by one vector (``warp_points`` calls ``warp``)."""
+
+    def __init__(self, vector):
+        self.vector = torch.tensor(vector, dtype=torch.float32)
+
+    def warp(self, points):
+        return points + self.vector.to(points)
+
+
+def test_reference_residuals_match_their_closed_form():
+    from benchmarks.results import REFERENCE_RADIUS, reference_residuals
+    from nonrigid.types import Correspondences
+
+    gen = torch.Generator().manual_seed(0)
+    src = torch.rand(9, 3, generator=gen)
+    offsets = torch.tensor([0.0, 0.01, 0.02, 0.03, 0.039, 0.041, 0.1, 0.5, 1.0])  # along x, from the shifted source
+    tgt = src + torch.tensor([0.2, 0.0, 0.0]) + offsets[:, None] * torch.tensor([1.0, 0.0, 0.0])
+    corr = Correspondences(torch.arange(9), torch.arange(9), src, tgt, torch.ones(9))
+    out = reference_residuals(_Shift([0.2, 0.0, 0.0]), corr)
+    assert out["reference_count"] == 9
+    assert out["reference_median"] == pytest.approx(0.039, abs=1e-6)  # the 5th of the 9 sorted offsets
+    assert out["reference_within"] == pytest.approx(100.0 * 5 / 9)  # 0 .. 0.039 are below REFERENCE_RADIUS
+    assert REFERENCE_RADIUS == 0.04
+    identity = reference_residuals(_Shift([0.0, 0.0, 0.0]), corr)
+    expected = (tgt - src).norm(dim=1).median().item()  # torch's median of an odd count is the middle value
+    assert identity["reference_median"] == pytest.approx(expected, abs=1e-6) and identity["reference_within"] == 0.0
