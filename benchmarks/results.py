@@ -154,16 +154,14 @@ def pipeline_row_specs(weights: Path, ndp_options: dict, *, with_gt: bool = True
     if with_gt:
         rows.append(PipelineRowSpec("gt+ndp", "gt + NDP (upper bound)", {"name": "gt"}, ndp))
     if lepard_file is not None:
-        rows.append(PipelineRowSpec("lepard-file+ndp", "Lepard (released prediction) + NDP",
-                                    {"name": "lepard-file", "path": str(lepard_file)}, ndp))
-        rows.append(PipelineRowSpec("lepard-file+lndp", "Lepard (released prediction) + LNDP",
-                                    {"name": "lepard-file", "path": str(lepard_file)},
-                                    {**ndp, "preset": "lndp"}))
-        # a diagnostic of the default's annealing on large motions (docs/PRUNING.md), not a chosen setting
-        rows.append(PipelineRowSpec("lepard-file+ndp-decay0.7",
-                                    "Lepard (released prediction) + NDP, landmark_scale_decay 0.7 (diagnostic)",
-                                    {"name": "lepard-file", "path": str(lepard_file)},
-                                    {**ndp, "landmark_scale_decay": 0.7}))
+        # the last row is a diagnostic of the default's annealing on large motions (docs/PRUNING.md), not a setting
+        for key, label, backend in (
+                ("lepard-file+ndp", "NDP", ndp),
+                ("lepard-file+lndp", "LNDP", {**ndp, "preset": "lndp"}),
+                ("lepard-file+ndp-decay0.7", "NDP, landmark_scale_decay 0.7 (diagnostic)",
+                 {**ndp, "landmark_scale_decay": 0.7})):
+            rows.append(PipelineRowSpec(key, f"Lepard (released prediction) + {label}",
+                                        {"name": "lepard-file", "path": str(lepard_file)}, backend))
     # 1000 points per cloud: CPD's E-step and M×M solve grow with the square / cube of the subsample
     rows.append(PipelineRowSpec("cpd", "CPD (rigid, then non-rigid; 1000 points)", {"name": "none"},
                                 {"name": "cpd", "samples": 1000}))
@@ -470,7 +468,14 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
 
 
 # ------------------------------------------------------------------------------------------------- pipeline table
-def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpec) -> str:
+def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpec,
+                  reference: Optional[Correspondences] = None) -> str:
+    """The cache key of one pipeline row; rows measured against ``reference`` correspondences get their own keys."""
+    extra = {}
+    if reference is not None:
+        points = torch.cat([reference.src_points, reference.tgt_points], 1).to(torch.float64).cpu().numpy()
+        extra["reference"] = {"sha": hashlib.sha256(points.tobytes()).hexdigest()[:16],
+                              "radius": run.eval_cfg.match_thresh}
     matcher = dict(spec.matcher)
     if "weights" in matcher:
         matcher["weights"] = run.weights_sha  # the file's content, not its path
@@ -480,7 +485,7 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
                 defaults=_defaults_digest(),
                 backend=spec.backend, pruner=run.opts.config["pruner"], seed=run.seed, device=str(run.device),
                 io=run.opts.config["io"],
-                eval=run.opts.config["eval"], version=run.version)
+                eval=run.opts.config["eval"], version=run.version, **extra)
 
 
 def _defaults_digest() -> str:
@@ -507,11 +512,8 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
 
     rows = []
     for spec in specs:
-        keys = {src.name: _pipeline_key(run, dataset, src, spec) for src in pairs}
+        keys = {src.name: _pipeline_key(run, dataset, src, spec, reference) for src in pairs}
         cached = {name: run.cache.get(key) for name, key in keys.items()}
-        if reference is not None:  # rows cached before the reference residuals were measured are measured again
-            cached = {name: row if row is None or "reference_median" in row or row.get("status") != "ok" else None
-                      for name, row in cached.items()}
         pipeline = None
         unavailable = None
         if any(v is None for v in cached.values()):
@@ -549,7 +551,7 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
                 row["chamfer_after"] = result.diagnostics.get("chamfer_after")
                 row["fallback"] = result.diagnostics.get("backend", {}).get("fallback")
                 if reference is not None:
-                    row.update(reference_residuals(result.deformation, reference))
+                    row.update(reference_residuals(result.deformation, reference, run.eval_cfg.match_thresh))
                 if spec.key in keep_flow:
                     flow_dir = run.cache.folder / "flows"
                     flow_dir.mkdir(exist_ok=True)
@@ -569,16 +571,16 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
     return rows
 
 
-REFERENCE_RADIUS = 0.04
-"""A reference correspondence counts as reproduced when the deformation moves its source point within this many
-metres of its target point: the inlier threshold of IR (docs/EVALUATION.md), which is also how far a reference
-match of coarse nodes may itself be from the true motion."""
+REFERENCE_RADIUS = EvalConfig.match_thresh
+"""The default radius of :func:`reference_residuals`: the inlier threshold of IR (``eval.match_thresh``,
+docs/EVALUATION.md), which is also about how far a reference match of coarse nodes may itself be from the true
+motion. The results page passes its config's ``match_thresh``."""
 
 
-def reference_residuals(deformation, reference: Correspondences) -> dict:
+def reference_residuals(deformation, reference: Correspondences, radius: float = REFERENCE_RADIUS) -> dict:
     """How well ``deformation`` reproduces ``reference`` correspondences (a stand-in for ground-truth flow):
     ``reference_median`` the median of |deformation(p) − q| over them (m), ``reference_within`` the share (%) within
-    :data:`REFERENCE_RADIUS`, ``reference_count`` how many there are."""
+    ``radius`` metres, ``reference_count`` how many there are."""
     from nonrigid.pipeline import warp_points
 
     with torch.no_grad():
@@ -586,7 +588,7 @@ def reference_residuals(deformation, reference: Correspondences) -> dict:
         moved = warp_points(deformation, src)
         residual = (moved - reference.tgt_points.to(moved)).norm(dim=1).cpu().numpy().astype(np.float64)
     return {"reference_median": float(np.median(residual)),
-            "reference_within": float(100.0 * (residual < REFERENCE_RADIUS).mean()),
+            "reference_within": float(100.0 * (residual < radius).mean()),
             "reference_count": int(residual.size)}
 
 
@@ -761,7 +763,8 @@ def _run_section(run: _Run, name: str) -> dict:
         reference = _moose_reference(lepard)
         rows = pipeline_table(run, name, pairs, specs, keep_flow=("diffpcr+ndp",), reference=reference)
         if reference is not None:
-            section["reference"] = {"file": str(lepard), "count": len(reference), "radius_m": REFERENCE_RADIUS,
+            section["reference"] = {"file": str(lepard), "count": len(reference),
+                                    "radius_m": run.eval_cfg.match_thresh,
                                     "what": "the matches of Lepard's released prediction that its ir_mask flags as "
                                             "inliers (against the sequence's ground truth)"}
         section["pipeline"] = {"order": [s.key for s in specs], "labels": {s.key: s.label for s in specs},
@@ -875,9 +878,7 @@ def _moose_reference(lepard: Optional[Path]) -> Optional[Correspondences]:
     mask = corr.meta.get("ir_mask")
     if mask is None or not mask.any():
         return None
-    keep = torch.from_numpy(np.asarray(mask, dtype=bool))
-    return Correspondences(corr.src_idx[keep], corr.tgt_idx[keep], corr.src_points[keep], corr.tgt_points[keep],
-                           corr.confidence[keep], {"source": str(lepard)})
+    return corr.select(torch.from_numpy(np.asarray(mask, dtype=bool)))
 
 
 def _moose_preview(run: _Run, src: PairSource, rows: list[dict]) -> dict:
@@ -1083,8 +1084,9 @@ def check_claims(results: dict) -> list[str]:
         lines += _pipeline_claims(sections, name, "EPE", "<", "m", 4)
         lines += _pipeline_claims(sections, name, "AccR", ">", "%", 2)
     if (sections.get("moose") or {}).get("status") == "ok":
+        radius = (sections["moose"].get("reference") or {}).get("radius_m", REFERENCE_RADIUS)
         lines += _pipeline_claims(sections, "moose", "reference_within", ">", "%", 1,
-                                  label="reference matches reproduced (within 0.04 m)")
+                                  label=f"reference matches reproduced (within {radius:g} m)")
     template = (sections.get("template") or {})
     if template.get("status") == "ok":
         lines += [f"template fitting, {c['check']}: {'yes' if c['ok'] else 'no'}"
@@ -1159,13 +1161,14 @@ def _kept_cell(summary: dict) -> str:
     return f"{corr:.1f}{kept_text} ({summary.get('fallbacks', 0)})"
 
 
-def _pipeline_lines(pipeline: dict, with_gt: bool) -> list[str]:
+def _pipeline_lines(pipeline: dict, with_gt: bool, radius: float = REFERENCE_RADIUS) -> list[str]:
+    """The pipeline table; without ground truth (``with_gt`` False) its reference columns use ``radius`` (m)."""
     if with_gt:
         lines = ["| row | full EPE (m) / AccS / AccR / Outlier (%) | vis | occ | IR (%) | NFMR (%) | matches → kept "
                  "(chamfer fallbacks) | s / pair | pairs |",
                  "|---|---|---|---|---|---|---|---|---|"]
     else:
-        lines = ["| row | reference residual, median (m) | reference within 0.04 m (%) | chamfer before (m) | "
+        lines = [f"| row | reference residual, median (m) | reference within {radius:g} m (%) | chamfer before (m) | "
                  "chamfer after (m) | matches → kept (chamfer fallbacks) | s / pair | pairs |",
                  "|---|---|---|---|---|---|---|---|"]
     for key in pipeline["order"]:
@@ -1310,7 +1313,8 @@ def render_page(results: dict) -> str:
                   "(one without correspondences, one with them: `ndp/backend.py`); CPD is the back-end `cpd` with "
                   "no matcher."
                   + (" Cells: EPE (m) / AccS / AccR / Outlier (%)." if with_gt else ""), ""]
-        lines += _pipeline_lines(section["pipeline"], with_gt) + [""]
+        radius = (section.get("reference") or {}).get("radius_m", REFERENCE_RADIUS)
+        lines += _pipeline_lines(section["pipeline"], with_gt, radius) + [""]
         configs = section["pipeline"].get("configs", {})
         if configs:
             lines += ["Row configs (`--matcher`/`--backend`/`--set` of `nonrigid run`):", ""]
