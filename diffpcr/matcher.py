@@ -10,8 +10,9 @@ Options (``--set matcher.KEY=VALUE``):
   — every field of ``SamplerConfig`` (``diffpcr`` only; defaults: the checkpoint config's sampler, which is the
   paper's 20 / 0.0 / gaussian for both presets);
 - ``threshold`` (0.2), ``mutual`` (true): correspondence extraction (defaults from the checkpoint config);
-- ``max_points``: cap on points per cloud fed to the network (default: the checkpoint's ``backbone.max_points``),
-  a random subset seeded by (seed, pair name).
+- ``max_points``: cap on points per cloud fed to the network (default: the checkpoint's ``backbone.max_points``);
+- ``cap``: how a larger cloud is cut to it: ``grid`` (the default: an even spread that no seed changes) or
+  ``random`` (a subset seeded by (seed, pair name), as training draws).
 
 ``oneshot`` is the same network with zero reverse steps: the Lepard head's matrix gives the correspondences (the
 paper's "0*" row; DESIGN.md "the Lepard-style baseline").
@@ -34,6 +35,7 @@ from nonrigid.types import Correspondences, PointCloudPair
 
 from .config import SamplerConfig
 from .model import DiffPCR, load_model, sample_and_extract
+from .preprocess import CAP_RULES
 
 __all__ = ["SHIPPED_WEIGHTS", "MatcherOptions", "default_weights", "DiffPCRMatcher", "OneShotMatcher"]
 
@@ -55,6 +57,13 @@ class MatcherOptions:
     """Keep only mutual row/column maxima (None = the checkpoint's ``correspondence.mutual``, true)."""
     max_points: Optional[int] = None
     """Points per cloud fed to the network (None = the checkpoint's ``backbone.max_points``)."""
+    cap: str = "grid"
+    """How a cloud above ``max_points`` is cut: ``grid`` (an even spread, the same for every seed;
+    ``diffpcr.preprocess.grid_cap_indices``) or ``random`` (a subset seeded by the pair and the run's seed, the
+    rule training draws from). ``grid`` is the default: on the 35 validation pairs it matched ``random`` (IR 51.1
+    against 51.4 / 51.3 % with seeds 0 / 1 on the 4DMatch-style ones, 20.9 against 20.1 / 20.2 % on the
+    4DLoMatch-style ones) and it takes the seed out of the matches, which on a 1.35 M-vertex mesh moved the IR
+    between 65.9 and 76.8 % (docs/EVALUATION.md)."""
 
 
 def default_weights() -> Path:
@@ -99,6 +108,8 @@ class DiffPCRMatcher:
                            else int(self.options.max_points))
         if self.max_points < 1:
             raise InputError("matcher.max_points", f"must be >= 1, got {self.max_points}")
+        if self.options.cap not in CAP_RULES:
+            raise InputError("matcher.cap", f"must be one of {', '.join(CAP_RULES)}, got {self.options.cap!r}")
         # The sampler's compat flag changes what ``DiffPCR.sample`` returns; keep the model's config in step.
         self.model.cfg = dataclasses.replace(self.model.cfg, sampler=self.sampler)
 
@@ -122,7 +133,8 @@ class DiffPCRMatcher:
         """What ``report.json`` records under ``diagnostics.matcher``: which weights (file and sha256) and settings."""
         return {"weights": str(self.weights), "weights_sha256": self.weights_sha256, "steps": self._steps(),
                 "init": self.sampler.init if self._steps() else None, "eta": self.sampler.eta if self._steps() else None,
-                "threshold": self.threshold, "mutual": self.mutual, "max_points": self.max_points}
+                "threshold": self.threshold, "mutual": self.mutual, "max_points": self.max_points,
+                "cap": self.options.cap}
 
     def match(self, pair: PointCloudPair) -> Correspondences:
         """Correspondences between ``pair.src`` and ``pair.tgt`` (indices into them; points = superpoints).
@@ -133,7 +145,7 @@ class DiffPCRMatcher:
         corr = sample_and_extract(self.model, pair, steps=self._steps(), eta=self.sampler.eta,
                                   init=self.sampler.init, start_step=self.sampler.start_step,
                                   threshold=self.threshold, mutual=self.mutual, max_points=self.max_points,
-                                  seed=seed, matcher=self.name).correspondences
+                                  seed=seed, cap=self.options.cap, matcher=self.name).correspondences
         corr.meta["weights"] = str(self.weights)
         corr.meta["weights_sha256"] = self.weights_sha256
         return corr

@@ -45,7 +45,7 @@ from .diffusion import CosineSchedule, ddim_sample, q_sample, sample_timesteps
 from .gt import coarse_gt_flow, gt_warp, mutual_nn_matrix
 from .lepard import InitialMatch, LepardHead
 from .losses import focal_loss, lepard_loss, mutual_matches, total_loss
-from .preprocess import KPBatch, build_batch, cap_indices, used_upsample_levels
+from .preprocess import CAP_RULES, KPBatch, build_batch, cap_indices, grid_cap_indices, used_upsample_levels
 from .types import CoarseFeatures
 
 __all__ = [
@@ -314,11 +314,21 @@ def extract_correspondences(
                            tgt_points=tgt_points, confidence=conf, meta=dict(meta or {}))
 
 
-def prepare_clouds(pair: PointCloudPair, max_points: int, generator: Optional[torch.Generator] = None
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The pair's clouds capped at ``max_points`` each (``preprocess.cap_indices``, seeded): ((N', 3), (M', 3))."""
-    src_keep = cap_indices(pair.src.shape[0], int(max_points), generator)
-    tgt_keep = cap_indices(pair.tgt.shape[0], int(max_points), generator)
+def prepare_clouds(pair: PointCloudPair, max_points: int, generator: Optional[torch.Generator] = None,
+                   cap: str = "grid") -> tuple[torch.Tensor, torch.Tensor]:
+    """The pair's clouds capped at ``max_points`` each: ((N', 3), (M', 3)).
+
+    ``cap`` (``preprocess.CAP_RULES``): ``"grid"`` keeps ``preprocess.grid_cap_indices`` (an even spread, the same
+    for every seed: the inference default, ``diffpcr.matcher.MatcherOptions.cap``); ``"random"`` draws
+    ``preprocess.cap_indices`` from ``generator`` (the reference loader's rule, as training draws)."""
+    if cap == "random":
+        src_keep = cap_indices(pair.src.shape[0], int(max_points), generator)
+        tgt_keep = cap_indices(pair.tgt.shape[0], int(max_points), generator)
+    elif cap == "grid":
+        src_keep = grid_cap_indices(pair.src, int(max_points))
+        tgt_keep = grid_cap_indices(pair.tgt, int(max_points))
+    else:
+        raise ValueError(f"cap must be one of {', '.join(CAP_RULES)}, got {cap!r}")
     return pair.src[src_keep.to(pair.src.device)], pair.tgt[tgt_keep.to(pair.tgt.device)]
 
 
@@ -334,13 +344,14 @@ def inference(model: DiffPCR):
         model.train(was_training)
 
 
-def encode_pair(model: DiffPCR, pair: PointCloudPair, max_points: int, seed: int
+def encode_pair(model: DiffPCR, pair: PointCloudPair, max_points: int, seed: int, cap: str = "grid"
                 ) -> tuple[CoarseFeatures, torch.Generator]:
-    """The clouds capped at ``max_points`` (a CPU generator seeded with ``seed``), encoded without gradient, and
+    """The clouds capped at ``max_points`` (rule ``cap`` of :func:`prepare_clouds`; a random cap draws from a CPU
+    generator seeded with ``seed``), encoded without gradient, and
     a generator on the model's device seeded with ``seed``, in the state ``sample_and_extract`` samples with:
     (coarse features, device generator). ``sample_and_extract`` encodes with it (its first half)."""
     cpu_gen = torch.Generator().manual_seed(int(seed))
-    src, tgt = prepare_clouds(pair, int(max_points), cpu_gen)
+    src, tgt = prepare_clouds(pair, int(max_points), cpu_gen, cap)
     dev_gen = torch.Generator(device=model.device).manual_seed(int(seed))
     with inference(model):
         coarse = model.encode(model.build_batch([src], [tgt]))
@@ -396,6 +407,7 @@ def sample_and_extract(
     mutual: Optional[bool] = None,
     max_points: Optional[int] = None,
     seed: int = 0,
+    cap: str = "grid",
     matcher: str = "diffpcr",
     coarse: Optional[CoarseFeatures] = None,
     trajectory: bool = False,
@@ -411,9 +423,10 @@ def sample_and_extract(
         steps, eta, init, start_step: the sampler (``DiffPCR.sample``); steps = 0 is the Lepard matrix.
         threshold, mutual: the selection rule (``extract_correspondences``).
         max_points, seed: the cap per cloud and the seed.
+        cap: how a cloud above the cap is cut (:func:`prepare_clouds`).
         matcher: the name recorded in the correspondences' ``meta``.
-        coarse: the pair already encoded (``PairMatch.coarse`` of an earlier call with the same ``max_points``
-            and ``seed``): skips capping and encoding, the sampler is seeded as if it had encoded.
+        coarse: the pair already encoded (``PairMatch.coarse`` of an earlier call with the same ``max_points``,
+            ``cap`` and ``seed``): skips capping and encoding, the sampler is seeded as if it had encoded.
         trajectory: also return every step's matrix (``PairMatch.trajectory``, ``PairMatch.correspondences_at``).
 
     Returns:
@@ -426,7 +439,7 @@ def sample_and_extract(
     encode_s = 0.0
     if coarse is None:
         t0 = time.perf_counter()
-        coarse, _ = encode_pair(model, pair, max_points, seed)
+        coarse, _ = encode_pair(model, pair, max_points, seed, cap)
         synchronize(model.device)
         encode_s = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -458,6 +471,7 @@ def sample_and_extract(
         "threshold": threshold,
         "mutual": mutual,
         "num_superpoints": {"src": n, "tgt": m},
+        "cap": cap,
         "preset": cfg.preset,
     }
     matrix = result.matrix[0, :n, :m]

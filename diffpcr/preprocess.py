@@ -57,6 +57,10 @@ __all__ = [
     "calibrate_neighbour_limits",
     "calibration_histogram_size",
     "cap_indices",
+    "grid_cap_indices",
+    "grid_cap_size",
+    "grid_pick_indices",
+    "CAP_RULES",
     "level_grid_sizes",
     "used_upsample_levels",
     "CloudTopology",
@@ -141,6 +145,112 @@ def cap_indices(num_points: int, max_points: int, generator: torch.Generator | N
     if num_points <= max_points:
         return torch.arange(num_points)
     return torch.randperm(num_points, generator=generator)[:max_points].sort().values
+
+
+CAP_RULES = ("random", "grid")
+"""How a cloud above the cap is cut: ``random`` (:func:`cap_indices`, the reference loader's seeded random subset,
+what training sees) or ``grid`` (:func:`grid_cap_indices`, an even spread that does not depend on any seed)."""
+
+
+def _voxel_keys_at_corner(points: np.ndarray, size: float) -> np.ndarray:
+    """(N, 3) int64 keys floor((p − min corner) / size)."""
+    return np.floor((points - points.min(axis=0)) / size).astype(np.int64)
+
+
+def _occupied_voxels(points: np.ndarray, size: float) -> tuple[np.ndarray, int]:
+    """(inverse (N,), occupied count) of the cubic grid of ``size`` with its origin at the points' minimum corner."""
+    keys = _voxel_keys_at_corner(points, size)
+    extent = keys.max(axis=0) + 1
+    linear = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
+    uniq, inverse = np.unique(linear, return_inverse=True)
+    return inverse.reshape(-1), int(uniq.size)
+
+
+def grid_cap_size(points: np.ndarray, max_points: int, tolerance: float = 1.01) -> float:
+    """A voxel size whose grid (origin at the minimum corner) has at most ``max_points`` occupied voxels, with a
+    size ``tolerance`` x finer that has more: from a surface's guess (extent / sqrt(cap)), a bracket by doubling or
+    halving, then bisection in log-size.
+
+    The count is not strictly monotone in the size; the search keeps the bracket count(small) > cap >= count(large)
+    and returns ``large``. ``points``: (N, 3) float64 with N > max_points and a non-zero extent."""
+    corner = points.min(axis=0)
+    span = float(np.linalg.norm(points.max(axis=0) - corner))
+
+    def count(size: float) -> int:
+        keys = np.floor((points - corner) / size).astype(np.int64)
+        extent = keys.max(axis=0) + 1
+        linear = np.sort((keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2])
+        return 1 + int(np.count_nonzero(linear[1:] != linear[:-1]))
+
+    large = small = span / math.sqrt(max_points)
+    while count(large) > max_points:
+        small, large = large, large * 2.0
+    if small == large:
+        while count(small) <= max_points:
+            large, small = small, small / 2.0
+    while large / small > tolerance:
+        middle = math.sqrt(small * large)
+        if count(middle) > max_points:
+            small = middle
+        else:
+            large = middle
+    return large
+
+
+def grid_pick_indices(points: np.ndarray, size: float) -> np.ndarray:
+    """From every occupied voxel of the grid of ``size`` (origin at the minimum corner), the member nearest the
+    voxel's centre (ties: the lowest x, then y, then z): (V,) int64 ascending. ``points``: (N, 3) float64.
+
+    The centre of the cube, not the members' barycentre: a barycentre is equidistant from two members (the
+    frequent two-point voxel), and its rounding depends on the summation order, so the pick would depend on the
+    order of the points; the cube's centre does not."""
+    keys = _voxel_keys_at_corner(points, size)
+    inverse, occupied = _occupied_voxels(points, size)
+    d2 = ((points - (points.min(axis=0) + (keys + 0.5) * size)) ** 2).sum(axis=1)
+    nearest = _group_min(inverse, d2, occupied)
+    candidates = np.flatnonzero(d2 == nearest[inverse])  # one per voxel but for exact ties
+    order = np.lexsort((points[candidates, 2], points[candidates, 1], points[candidates, 0], inverse[candidates]))
+    voxels = inverse[candidates[order]]
+    first = candidates[order][np.r_[True, voxels[1:] != voxels[:-1]]]
+    return np.sort(first)
+
+
+def _group_min(groups: np.ndarray, values: np.ndarray, num_groups: int) -> np.ndarray:
+    """(num_groups,) min of ``values`` per group (+inf for an empty one): ``np.minimum.at`` by one sort, 10x faster."""
+    out = np.full(num_groups, np.inf)
+    order = np.argsort(groups, kind="stable")
+    sorted_groups = groups[order]
+    starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+    out[sorted_groups[starts]] = np.minimum.reduceat(values[order], starts)
+    return out
+
+
+def grid_cap_indices(points: torch.Tensor | np.ndarray, max_points: int) -> torch.Tensor:
+    """Indices of a spatially even subset of at most ``max_points`` points, independent of any seed.
+
+    The points are binned on the finest cubic grid (origin at the cloud's minimum corner) with at most
+    ``max_points`` occupied voxels (:func:`grid_cap_size`, to 1 %), and every occupied voxel keeps the member
+    nearest its centre (:func:`grid_pick_indices`). Unlike a random subset, two runs with different seeds,
+    or the same surface sampled far more densely, give the same coverage, and dense parts of a scan do not take
+    the cap's points from sparse ones.
+
+    Args:
+        points: (N, 3) float (any device; read on the CPU).
+        max_points: the cap (>= 1).
+
+    Returns:
+        (min(N, V),) int64 ascending, V <= max_points the occupied voxels; ``arange(N)`` when N <= max_points.
+    """
+    num = int(points.shape[0])
+    if int(max_points) < 1:
+        raise ValueError(f"max_points must be >= 1, got {max_points}")
+    if num <= max_points:
+        return torch.arange(num)
+    p = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
+    p = p.astype(np.float64, copy=False)
+    if not np.ptp(p, axis=0).any():
+        return torch.zeros(1, dtype=torch.long)  # every point at one place
+    return torch.from_numpy(grid_pick_indices(p, grid_cap_size(p, int(max_points))))
 
 
 # ---------------------------------------------------------------------------------------------------------------

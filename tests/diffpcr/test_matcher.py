@@ -138,6 +138,24 @@ def test_every_sampler_field_is_a_diffpcr_option(weights):
     assert m.sampler.start_step == 500 and m.sampler.steps == 5
 
 
+def test_grid_cap_takes_the_seed_out_of_a_capped_cloud(weights, pair_path):
+    """Above ``max_points`` the default ``grid`` cap feeds the network the same points whatever the seed (at η = 0
+    from the backbone matrix nothing else is drawn, so the matches are equal); ``random`` draws a subset per seed."""
+    from diffpcr.model import prepare_clouds
+    from diffpcr.preprocess import grid_cap_indices
+
+    pair = load_4dmatch_npz(pair_path)
+    options = {"weights": str(weights), "steps": 2, "init": "backbone", "eta": 0.0, "threshold": -1e9,
+               "mutual": False, "max_points": 300}
+    grid = [build_matcher("diffpcr", options, seed=seed).match(pair) for seed in (1, 2)]
+    assert grid[0].meta["cap"] == "grid" and len(grid[0]) > 0
+    assert torch.equal(grid[0].src_idx, grid[1].src_idx) and torch.equal(grid[0].confidence, grid[1].confidence)
+    src, tgt = prepare_clouds(pair, 300)
+    assert torch.equal(src, pair.src[grid_cap_indices(pair.src, 300)]) and len(src) <= 300 and len(tgt) <= 300
+    a, b = (prepare_clouds(pair, 300, torch.Generator().manual_seed(s), cap="random")[0] for s in (1, 2))
+    assert len(a) == len(b) == 300 and not torch.equal(a, b)
+
+
 @pytest.mark.parametrize("options, where", [
     ({"init": "zeros"}, "matcher.init"),
     ({"eta": 2.0}, "matcher.eta"),
@@ -145,6 +163,7 @@ def test_every_sampler_field_is_a_diffpcr_option(weights):
     ({"steps": "many"}, "matcher.steps"),
     ({"colour": 1}, "colour"),
     ({"max_points": 0}, "matcher.max_points"),
+    ({"cap": "farthest"}, "matcher.cap"),
 ])
 def test_bad_options_raise_input_error(weights, options, where):
     with pytest.raises(InputError, match=where.replace(".", r"\.")):

@@ -18,6 +18,9 @@ from diffpcr.preprocess import (
     calibrate_neighbour_limits,
     calibration_histogram_size,
     cap_indices,
+    grid_cap_indices,
+    grid_cap_size,
+    grid_pick_indices,
     grid_subsample,
     radius_neighbours,
 )
@@ -325,6 +328,60 @@ def test_cap_indices():
     idx = cap_indices(100, 30, gen)
     assert idx.shape == (30,) and idx.unique().numel() == 30 and torch.all(idx[1:] > idx[:-1])
     assert torch.equal(cap_indices(20, 30), torch.arange(20))
+
+
+def slow_grid_pick(points: np.ndarray, size: float) -> list:
+    """Per-point loop: voxel floor((p - min corner) / size) of each point; from every voxel the member nearest the
+    voxel's centre (ties: the lowest x, then y, then z); ascending indices."""
+    corner = points.min(axis=0)
+    members: dict = {}
+    for i, p in enumerate(points):
+        members.setdefault(tuple(int(math.floor(c)) for c in (p - corner) / size), []).append(i)
+    picked = []
+    for key, idx in members.items():
+        centre = corner + (np.array(key) + 0.5) * size
+        picked.append(min(idx, key=lambda i: (float(((points[i] - centre) ** 2).sum()), *points[i])))
+    return sorted(picked)
+
+
+def test_grid_cap_indices_against_a_slow_twin():
+    rng = np.random.default_rng(3)
+    # a bumpy sheet, denser on one side: what a depth scan looks like
+    uv = rng.random((3000, 2)) ** np.array([1.0, 2.0])
+    points = np.c_[uv, 0.1 * np.sin(6 * uv[:, 0])].astype(np.float32)
+    cap = 400
+    idx = grid_cap_indices(torch.from_numpy(points), cap)
+    assert idx.dtype == torch.long and torch.all(idx[1:] > idx[:-1]) and 0.8 * cap <= len(idx) <= cap
+    p64 = points.astype(np.float64)
+    size = grid_cap_size(p64, cap)
+    assert idx.tolist() == slow_grid_pick(p64, size)
+    count = lambda s: len({tuple(k) for k in np.floor((p64 - p64.min(0)) / s).astype(int)})  # noqa: E731
+    # within the cap, and not much coarser than needed (the count is not monotone in the size: voxels shift with it)
+    assert count(size) <= cap < count(size / 1.2)
+    for s in (0.03, 0.1):
+        assert grid_pick_indices(p64, s).tolist() == slow_grid_pick(p64, s)
+    # the order of the points does not matter
+    again = grid_cap_indices(np.ascontiguousarray(points[::-1]), cap)
+    assert sorted((len(points) - 1 - again).tolist()) == idx.tolist()
+    assert torch.equal(grid_cap_indices(points, 5000), torch.arange(3000))
+    # exact ties (two members mirrored about their voxel's centre) go to the lower x, whatever the order
+    tied = np.array([[0.25, 0.5, 0.5], [0.75, 0.5, 0.5], [1.5, 0.5, 0.5], [0.0, 0.0, 0.0], [2.0, 1.0, 1.0]])
+    assert grid_pick_indices(tied, 1.0).tolist() == [0, 2, 4] == slow_grid_pick(tied, 1.0)
+    assert grid_pick_indices(tied[[1, 0, 2, 3, 4]], 1.0).tolist() == [1, 2, 4]
+    assert torch.equal(grid_cap_indices(np.ones((10, 3)), 4), torch.zeros(1, dtype=torch.long))
+    with pytest.raises(ValueError, match="max_points"):
+        grid_cap_indices(points, 0)
+
+
+def test_grid_cap_spreads_evenly_where_a_random_cap_follows_the_density():
+    rng = np.random.default_rng(4)
+    dense = rng.random((9000, 3)) * np.array([0.5, 1.0, 0.0])  # left half: 9x the density of the right half
+    sparse = rng.random((1000, 3)) * np.array([0.5, 1.0, 0.0]) + np.array([0.5, 0.0, 0.0])
+    points = torch.from_numpy(np.r_[dense, sparse])
+    grid = points[grid_cap_indices(points, 500)]
+    rand = points[cap_indices(len(points), 500, torch.Generator().manual_seed(0))]
+    right = lambda p: float((p[:, 0] >= 0.5).float().mean())  # noqa: E731
+    assert 0.4 < right(grid) < 0.6 and right(rand) < 0.2
 
 
 # ------------------------------------------------------------------------------------------------------------
