@@ -153,17 +153,14 @@ what training sees) or ``grid`` (:func:`grid_cap_indices`, an even spread that d
 
 
 def _voxel_keys_at_corner(points: np.ndarray, size: float) -> np.ndarray:
-    """(N, 3) int64 keys floor((p − min corner) / size)."""
+    """(N, 3) int64 keys floor((p − min corner) / size), all >= 0."""
     return np.floor((points - points.min(axis=0)) / size).astype(np.int64)
 
 
-def _occupied_voxels(points: np.ndarray, size: float) -> tuple[np.ndarray, int]:
-    """(inverse (N,), occupied count) of the cubic grid of ``size`` with its origin at the points' minimum corner."""
-    keys = _voxel_keys_at_corner(points, size)
+def _linear_keys(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64 row-major index of non-negative (N, 3) voxel keys in their bounding box: ascending (x, y, z) order."""
     extent = keys.max(axis=0) + 1
-    linear = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-    uniq, inverse = np.unique(linear, return_inverse=True)
-    return inverse.reshape(-1), int(uniq.size)
+    return (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
 
 
 def grid_cap_size(points: np.ndarray, max_points: int, tolerance: float = 1.01) -> float:
@@ -173,13 +170,10 @@ def grid_cap_size(points: np.ndarray, max_points: int, tolerance: float = 1.01) 
 
     The count is not strictly monotone in the size; the search keeps the bracket count(small) > cap >= count(large)
     and returns ``large``. ``points``: (N, 3) float64 with N > max_points and a non-zero extent."""
-    corner = points.min(axis=0)
-    span = float(np.linalg.norm(points.max(axis=0) - corner))
+    span = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
-    def count(size: float) -> int:
-        keys = np.floor((points - corner) / size).astype(np.int64)
-        extent = keys.max(axis=0) + 1
-        linear = np.sort((keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2])
+    def count(size: float) -> int:  # occupied voxels: one sort, no inverse
+        linear = np.sort(_linear_keys(_voxel_keys_at_corner(points, size)))
         return 1 + int(np.count_nonzero(linear[1:] != linear[:-1]))
 
     large = small = span / math.sqrt(max_points)
@@ -205,7 +199,8 @@ def grid_pick_indices(points: np.ndarray, size: float) -> np.ndarray:
     frequent two-point voxel), and its rounding depends on the summation order, so the pick would depend on the
     order of the points; the cube's centre does not."""
     keys = _voxel_keys_at_corner(points, size)
-    inverse, occupied = _occupied_voxels(points, size)
+    uniq, inverse = np.unique(_linear_keys(keys), return_inverse=True)
+    inverse, occupied = inverse.reshape(-1), int(uniq.size)
     d2 = ((points - (points.min(axis=0) + (keys + 0.5) * size)) ** 2).sum(axis=1)
     nearest = _group_min(inverse, d2, occupied)
     candidates = np.flatnonzero(d2 == nearest[inverse])  # one per voxel but for exact ties
@@ -281,9 +276,7 @@ def _grid_core(points: np.ndarray, dl: float, arithmetic: str) -> tuple[np.ndarr
     """Barycentres (V, 3) float64 and inverse (N,) int64 of one cloud; voxels in ascending (x, y, z) key order."""
     keys = _voxel_keys(points, dl, arithmetic)
     keys -= keys.min(axis=0)  # non-negative even if rounding put a point just below the origin
-    extent = keys.max(axis=0) + 1
-    linear = (keys[:, 0] * extent[1] + keys[:, 1]) * extent[2] + keys[:, 2]
-    _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(_linear_keys(keys), return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     p64 = points.astype(np.float64, copy=False)
     sums = np.stack([np.bincount(inverse, weights=p64[:, a], minlength=counts.size) for a in range(3)], axis=1)
