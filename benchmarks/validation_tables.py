@@ -4,11 +4,15 @@
         --out diffpcr/weights/diffpcr_small_validation.json
     python -m benchmarks.validation_tables ndp --data DATA/s4dm --data DATA/s4dlo \
         --out docs/ndp_validation.json
+    python -m benchmarks.validation_tables select --data DATA/s4dm --data DATA/s4dlo \
+        --out docs/select_validation.json
 
 ``matcher`` (the model card): the shipped weights on the validation pairs, as ``train`` validates
 (5 Gaussian-start steps, every validation pair) and the rows that chose the start and threshold
 (every 4th of those pairs). ``ndp`` (docs/NDP.md): the back-end settings with the same Diff-PCR matches
-and the default pruner, on every 5th validation pair. Only ``val`` splits are read: these tables choose
+and the default pruner, on every 5th validation pair. ``select`` (docs/PRUNING.md): the matched fit and the
+chamfer-only fit of those pairs, of :data:`CACTUS_VAL_POSES` as partial views and as complete meshes, with the
+label-free signals of ndp/select.py that choose between them. Only ``val`` splits are read: these tables choose
 settings, so test data must not enter them. Each writes a JSON (command, date, machine, per-pair rows,
 means) and prints the markdown table the doc shows.
 
@@ -43,6 +47,14 @@ NDP_ROWS = (("robust (default), w_cd 0.1", {"preset": "robust"}),
             ("lndp", {"preset": "lndp"}),
             ("no matches (`--matcher none`, chamfer)", None))
 """(label, backend options or None = no correspondences) of the back-end table."""
+
+
+CACTUS_VAL_POSES = ((6, 11), (7, 14), (15, 18), (9, 17))
+"""Cactus pose pairs for validation: none is a results-page pair (benchmarks.results.CACTUS_POSE_PAIRS) or uses a
+pose of the tuning pair 5 -> 13."""
+
+SELECT_RATIOS = ((0.75, 2.0), (0.75, 1.5), (0.75, 3.0), (0.5, 2.0), (0.9, 2.0), (1.0, 1.0))
+"""(select_chamfer_ratio, select_distortion_ratio) rows of the ``select`` table; the first is the default."""
 
 
 def validation_pairs(folders: list) -> list:
@@ -131,7 +143,103 @@ def ndp_table(folders: list, weights: Optional[str], log, every: int = 5) -> dic
     return out
 
 
+def _select_jobs(folders: list, testdata: Path, scratch: Path, every: int) -> list:
+    """[(kind, name, how to load)] of the ``select`` table: synthetic pairs, cactus views, complete cactus meshes."""
+    import warnings
+
+    from nonrigid.convert import convert_meshes
+
+    jobs = [("synthetic", name, {"pair": path}) for name, path in validation_pairs(folders)[::every]]
+    cactus = Path(testdata) / "cactus"
+    if not (cactus / "cactus0.ply").is_file():
+        return jobs
+    for i, (a, b) in enumerate(CACTUS_VAL_POSES):
+        path = scratch / f"cactus{a}_{b}.npz"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            convert_meshes(cactus / f"cactus{a}.ply", cactus / f"cactus{b}.ply", path, views=True,
+                           preset="4dmatch", seed=100 + i, extent=1.5)
+        jobs.append(("cactus views", f"cactus{a}_{b} views", {"pair": path}))
+    jobs += [("cactus meshes", f"cactus{a}_{b} meshes", {"source": cactus / f"cactus{a}.ply",
+                                                         "target": cactus / f"cactus{b}.ply"})
+             for a, b in CACTUS_VAL_POSES]
+    return jobs
+
+
+def select_table(folders: list, weights: Optional[str], log, testdata: Path, every: int = 5) -> dict:
+    import copy
+    import tempfile
+    import warnings
+
+    import numpy as np
+
+    from ndp.select import fit_signals, prefer_chamfer
+    from nonrigid.io import load_4dmatch_npz
+    from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
+
+    base = copy.deepcopy(DEFAULT_CONFIG)
+    base["matcher"] = {"name": "diffpcr", **({"weights": weights} if weights else {})}
+    base["refine"] = {"name": "none"}
+    matcher = Pipeline(base)
+    fits = {"matched": Pipeline({**base, "backend": {"name": "ndp", "select_against_chamfer": False}}),
+            "chamfer": Pipeline({**base, "matcher": {"name": "none"}})}
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="nonrigid-select-") as scratch:
+        for kind, name, how in _select_jobs(folders, testdata, Path(scratch), every):
+            pair = (load_4dmatch_npz(how["pair"], max_points=30000, seed=0, name=name) if "pair" in how
+                    else matcher.load(source=how["source"], target=how["target"]))
+            seed = pair_run_seed(pair.name, 0)
+            torch.manual_seed(seed)
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                corr = matcher.matcher.match(pair)
+            row = {"kind": kind, "pair": name, "matches": len(corr)}
+            for label, pipeline in fits.items():
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    result = pipeline.register(pair, corr if label == "matched" else None, seed=seed)
+                signals = fit_signals(pair.src.float(), pair.tgt.float(), result.deformation.warp, seed=seed)
+                row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,
+                              "fallback": result.diagnostics.get("backend", {}).get("fallback")}
+            rows.append(row)
+            log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
+                f"{row['matched']['distortion']:.3f}), chamfer-only {row['chamfer']['EPE']:.4f} m "
+                f"({row['chamfer']['distortion']:.3f})")
+    rules = {}
+    for chamfer_ratio, distortion_ratio in SELECT_RATIOS:
+        chosen = ["chamfer" if prefer_chamfer(r["matched"], r["chamfer"], chamfer_ratio, distortion_ratio)
+                  else "matched" for r in rows]
+        rules[f"{chamfer_ratio:g} / {distortion_ratio:g}"] = {
+            "chamfer_ratio": chamfer_ratio, "distortion_ratio": distortion_ratio, "chosen": chosen,
+            "EPE": float(np.mean([r[c]["EPE"] for r, c in zip(rows, chosen)])),
+            "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
+            "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
+        }
+    means = {label: {"EPE": float(np.mean([r[label]["EPE"] for r in rows])),
+                     "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in fits}
+    means["oracle"] = {"EPE": float(np.mean([min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r in rows]))}
+    return {"pairs": rows, "rules": rules, "means": means}
+
+
 def markdown(kind: str, table: dict) -> str:
+    if kind == "select":
+        lines = ["| pair | matches | matched fit EPE | distortion | chamfer | chamfer-only EPE | distortion | chamfer "
+                 "| chosen |", "|---|---|---|---|---|---|---|---|---|"]
+        default = next(iter(table["rules"].values()))
+        for row, chosen in zip(table["pairs"], default["chosen"]):
+            m, c = row["matched"], row["chamfer"]
+            lines.append(f"| {row['kind']}: {row['pair']} | {row['matches']} | {m['EPE'] * 1000:.1f} mm | "
+                         f"{m['distortion']:.3f} | {m['chamfer'] * 1000:.1f} mm | {c['EPE'] * 1000:.1f} mm | "
+                         f"{c['distortion']:.3f} | {c['chamfer'] * 1000:.1f} mm | {chosen} |")
+        lines += ["", "| rule (chamfer ratio / distortion ratio) | mean EPE | mean AccR | pairs where it picks the "
+                  "better fit |", "|---|---|---|---|"]
+        n = len(table["pairs"])
+        for label, rule in table["rules"].items():
+            lines.append(f"| {label} | {rule['EPE'] * 1000:.1f} mm | {rule['AccR']:.1f} % | {rule['best_of_two']} of {n} |")
+        for label, mean in table["means"].items():
+            lines.append(f"| always {label} | {mean['EPE'] * 1000:.1f} mm | "
+                         f"{mean.get('AccR', float('nan')):.1f} % | |")
+        return "\n".join(lines) + "\n"
     if kind == "matcher":
         lines = ["| matcher | pairs | IR | NFMR | matches per pair |", "|---|---|---|---|---|"]
         for label, row in table["rows"].items():
@@ -152,10 +260,12 @@ def main(argv: Optional[list] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="python -m benchmarks.validation_tables",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("table", choices=["matcher", "ndp"])
+    parser.add_argument("table", choices=["matcher", "ndp", "select"])
     parser.add_argument("--data", action="append", required=True, help="4DMatch-format folder with a val split")
     parser.add_argument("--weights", default=None, help="Diff-PCR checkpoint (default: the shipped weights)")
     parser.add_argument("--out", required=True, help="JSON file to write")
+    parser.add_argument("--testdata", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "testdata"),
+                        help="folder with cactus/ (select: the cactus validation poses; skipped when absent)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     from nonrigid.errors import InputError
@@ -164,8 +274,11 @@ def main(argv: Optional[list] = None) -> int:
     log = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
     started = time.time()
     try:
-        build = matcher_table if args.table == "matcher" else ndp_table
-        table = {**_header(argv), **build(args.data, args.weights, log)}
+        if args.table == "select":
+            body = select_table(args.data, args.weights, log, Path(args.testdata))
+        else:
+            body = (matcher_table if args.table == "matcher" else ndp_table)(args.data, args.weights, log)
+        table = {**_header(argv), **body}
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -88,6 +88,27 @@ class NDPBackend:
         options["loss"] = "chamfer"
         return NDPConfig.from_options(self._with_seed(options))
 
+    def _select_against_chamfer(self, src: torch.Tensor, tgt: torch.Tensor, matched, cfg: NDPConfig):
+        """Fit chamfer-only too and keep whichever fit ndp/select.py prefers: (optimiser result, diagnostics)."""
+        from .select import fit_signals, prefer_chamfer
+
+        chamfer = NDPOptimizer(self._chamfer_config()).fit(src, tgt)
+        signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed)
+                   for name, result in (("matched", matched), ("chamfer", chamfer))}
+        use_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], cfg.select_chamfer_ratio,
+                                     cfg.select_distortion_ratio)
+        m, c = signals["matched"], signals["chamfer"]
+        reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} against "
+                  f"{m['chamfer']:.4g} m) without more distortion ({c['distortion']:.3g} against "
+                  f"{m['distortion']:.3g})" if use_chamfer else None)
+        selection = {"chosen": "chamfer" if use_chamfer else "matched", "signals": signals, "reason": reason,
+                     "chamfer_ratio": cfg.select_chamfer_ratio, "distortion_ratio": cfg.select_distortion_ratio,
+                     "matched_fit": {k: matched.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted",
+                                                                              "trust_radius", "robust_scale")}}
+        if use_chamfer:
+            warnings.warn(f"NDP: {reason}; the correspondences are not used", RuntimeWarning, stacklevel=3)
+        return (chamfer if use_chamfer else matched), selection
+
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
         """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
         t0 = time.perf_counter()
@@ -117,6 +138,11 @@ class NDPBackend:
                 fallback = (f"chamfer: only {trusted} of {result.diagnostics['landmarks_given']} landmarks agree "
                             f"with the robust fit (residual < {result.diagnostics['trust_radius']:.4g} m; "
                             f"min_trusted_landmarks={cfg.min_trusted_landmarks})")
+        selection = None
+        if fallback is None and src_l is not None and cfg.select_against_chamfer and not user_only:
+            result, selection = self._select_against_chamfer(src, tgt, result, cfg)
+            if selection["chosen"] == "chamfer":
+                preset = DEFAULT_CHAMFER_PRESET
         if fallback is not None:
             # Too few trustworthy matches: the result chamfer-only NDP gives (--matcher none), so that a bad
             # set of correspondences can never make the registration worse than ignoring it.
@@ -133,6 +159,10 @@ class NDPBackend:
                                            f"{result.diagnostics['non_finite_levels']}")
         deformation = result.deformation
         diagnostics = dict(result.diagnostics)
+        if selection is not None:
+            diagnostics["selection"] = selection
+            if selection["chosen"] == "chamfer":
+                diagnostics["fallback"] = selection["reason"]
         if fallback is not None:
             diagnostics["fallback"] = fallback
             if rejected is not None:

@@ -104,6 +104,13 @@ class NDPConfig:
     'trusted'; with fewer than this many the back-end refits chamfer-only (and says so). 0: never."""
     trust_factor: float = 2.0
     """See min_trusted_landmarks."""
+    select_against_chamfer: bool = False
+    """With correspondences, also fit chamfer-only NDP and keep it instead when it explains the data clearly
+    better without more distortion (ndp/select.py): the matches then cannot make a complete-surface pair worse."""
+    select_chamfer_ratio: float = 0.75
+    """The chamfer-only fit must reach at most this times the matched fit's two-way chamfer (ndp/select.py)."""
+    select_distortion_ratio: float = 2.0
+    """... and at most this times its local distortion (ndp/select.py)."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -133,7 +140,8 @@ class NDPConfig:
             bad("landmark_scale_decay", f"must be in (0, 1], got {self.landmark_scale_decay}")
         if self.min_trusted_landmarks < 0:
             bad("min_trusted_landmarks", f"must be >= 0, got {self.min_trusted_landmarks}")
-        for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor"):
+        for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor", "select_chamfer_ratio",
+                     "select_distortion_ratio"):
             if getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
@@ -190,7 +198,7 @@ PRESETS: dict[str, dict] = {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
-        "min_trusted_landmarks": 8, "trust_factor": 2.0,
+        "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

@@ -1,0 +1,82 @@
+"""Label-free choice between the matched fit and the chamfer-only fit (``select_against_chamfer``).
+
+Correspondences can make a fit worse than ignoring them: where two scans cover the same surface, chamfer
+alone is near-exact and centimetre-off learned matches only pull it away (full cactus meshes of the validation
+poses: 5-16 mm chamfer-only against 20-44 mm with the matches); where they do not, chamfer alone squeezes one
+scan into the other and the matches are what keeps the shape. Two signals of a fit tell the cases apart, both
+measured on the warped source and the target, no ground truth:
+
+- **data**: the two-way chamfer distance, the mean over both directions of the nearest-neighbour distance
+  between the warped source and the target (``samples`` seeded points of each);
+- **distortion**: the mean relative change of the lengths of the source's k-nearest-neighbour edges,
+  mean |‖w_i − w_j‖ − ‖p_i − p_j‖| / ‖p_i − p_j‖ (0 for any rigid motion, |s − 1| for a scaling by s).
+
+The chamfer-only fit replaces the matched one when it explains the data clearly better *and* is not much more
+distorted: ``chamfer_c ≤ chamfer_ratio · chamfer_m`` and ``distortion_c ≤ distortion_ratio · distortion_m``.
+A chamfer fit that squeezes a partial view into another has several times the distortion of the matched fit; one
+of two complete scans does not. The ratios (0.75 and 2.0) were chosen on validation pairs only (docs/PRUNING.md).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+__all__ = ["fit_signals", "prefer_chamfer", "knn_indices"]
+
+
+def knn_indices(points: torch.Tensor, k: int, chunk: int = 2048) -> torch.Tensor:
+    """(N, k) indices of each point's k nearest other points (squared distances by direct differences)."""
+    n = points.shape[0]
+    k = min(int(k), n - 1)
+    if k < 1:
+        return points.new_zeros((n, 0), dtype=torch.long)
+    out = []
+    for start in range(0, n, chunk):
+        q = points[start:start + chunk]
+        d = torch.cdist(q, points, compute_mode="donot_use_mm_for_euclid_dist")
+        rows = torch.arange(q.shape[0], device=points.device)
+        d[rows, rows + start] = float("inf")  # not its own neighbour
+        out.append(d.topk(k, dim=1, largest=False).indices)
+    return torch.cat(out)
+
+
+def _nearest_distance(query: torch.Tensor, ref: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    return torch.cat([torch.cdist(query[s:s + chunk], ref, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
+                      for s in range(0, query.shape[0], chunk)])
+
+
+def _subset(count: int, samples: int, gen: torch.Generator) -> torch.Tensor:
+    if count <= samples:
+        return torch.arange(count)
+    return torch.randperm(count, generator=gen)[:samples].sort().values
+
+
+@torch.no_grad()
+def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tensor], torch.Tensor], *,
+                samples: int = 3000, k: int = 8, seed: int = 0) -> dict:
+    """``{"chamfer", "distortion"}`` of the deformation ``warp`` (module docstring), on seeded subsets.
+
+    src: (N, 3) source points; tgt: (M, 3) target points; warp: maps (P, 3) source points to (P, 3).
+    The same seed gives the same subsets, so two fits of one pair are measured on the same points.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    p = src[_subset(src.shape[0], samples, gen).to(src.device)]
+    t = tgt[_subset(tgt.shape[0], samples, gen).to(tgt.device)].to(p.dtype)
+    w = warp(p).to(p.dtype)
+    chamfer = 0.5 * (_nearest_distance(w, t).mean() + _nearest_distance(t, w).mean())
+    nbr = knn_indices(p, k)
+    if nbr.shape[1] == 0:
+        distortion = torch.zeros((), dtype=p.dtype)
+    else:
+        before = (p[nbr] - p[:, None]).norm(dim=2)
+        after = (w[nbr] - w[:, None]).norm(dim=2)
+        distortion = ((after - before).abs() / before.clamp_min(1e-12)).mean()
+    return {"chamfer": float(chamfer), "distortion": float(distortion), "points": int(p.shape[0])}
+
+
+def prefer_chamfer(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float) -> bool:
+    """True when the chamfer-only fit's signals beat the matched fit's by the rule of the module docstring."""
+    return (chamfer["chamfer"] <= chamfer_ratio * matched["chamfer"]
+            and chamfer["distortion"] <= distortion_ratio * matched["distortion"])

@@ -1,0 +1,127 @@
+"""ndp/select.py: the fit signals against slow twins and closed forms, the rule, and the back-end's use of it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ndp.backend import NDPBackend
+from ndp.select import fit_signals, knn_indices, prefer_chamfer
+from nonrigid.types import Correspondences, PointCloudPair
+
+
+def _cloud(n: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(n, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def _rotation(axis, angle: float) -> torch.Tensor:
+    axis = torch.tensor(axis, dtype=torch.float64)
+    axis = axis / axis.norm()
+    k = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+
+
+def test_knn_matches_a_slow_twin():
+    pts = _cloud(150, 3)
+    got = knn_indices(pts, 5, chunk=32)  # several chunks
+    for i in range(len(pts)):
+        dists = sorted(((float((pts[i] - pts[j]).norm()), j) for j in range(len(pts)) if j != i))
+        assert set(got[i].tolist()) == {j for _, j in dists[:5]}
+    assert knn_indices(pts[:1], 5).shape == (1, 0)
+
+
+def test_signals_match_slow_twins():
+    src, tgt = _cloud(120, 1), _cloud(90, 2)
+
+    def warp(p):
+        return p + 0.1 * torch.sin(3 * p)
+
+    got = fit_signals(src, tgt, warp, samples=1000, k=4)
+    w = warp(src)
+    one = np.mean([min(float((a - b).norm()) for b in tgt) for a in w])
+    two = np.mean([min(float((a - b).norm()) for b in w) for a in tgt])
+    assert got["chamfer"] == pytest.approx(0.5 * (one + two), rel=1e-9)
+    rel = []
+    for i in range(len(src)):
+        nearest = sorted(range(len(src)), key=lambda j: float((src[i] - src[j]).norm()) if j != i else math.inf)[:4]
+        for j in nearest:
+            before = float((src[i] - src[j]).norm())
+            rel.append(abs(float((w[i] - w[j]).norm()) - before) / before)
+    assert got["distortion"] == pytest.approx(float(np.mean(rel)), rel=1e-9)
+    assert got["points"] == 120
+
+
+def test_closed_forms_rigid_and_scaling():
+    src = _cloud(200, 4)
+    rot, shift = _rotation([1, 2, 3], 2.0), torch.tensor([0.3, -1.0, 2.0], dtype=torch.float64)
+    rigid = fit_signals(src, src @ rot.T + shift, lambda p: p @ rot.T + shift, samples=500)
+    assert rigid["chamfer"] < 1e-12 and rigid["distortion"] < 1e-12
+    for s in (0.5, 1.3):
+        scaled = fit_signals(src, s * src, lambda p, s=s: s * p, samples=500)
+        assert scaled["chamfer"] < 1e-12 and scaled["distortion"] == pytest.approx(abs(s - 1), rel=1e-9)
+
+
+def test_signals_use_seeded_subsets():
+    src, tgt = _cloud(5000, 5), _cloud(4000, 6)
+
+    def warp(p):
+        return p
+
+    a = fit_signals(src, tgt, warp, samples=300, seed=7)
+    assert a == fit_signals(src, tgt, warp, samples=300, seed=7)
+    assert a["points"] == 300 and a != fit_signals(src, tgt, warp, samples=300, seed=8)
+
+
+@pytest.mark.parametrize("chamfer, distortion, expected", [
+    ((0.5, 1.0), (2.0, 1.0), True),    # much better data, twice the distortion: still chamfer
+    ((0.8, 1.0), (1.0, 1.0), False),   # not clearly better data
+    ((0.5, 1.0), (2.1, 1.0), False),   # more than twice as distorted
+    ((1.0, 1.0), (0.0, 0.0), False),   # equal data: the matches stay
+])
+def test_rule(chamfer, distortion, expected):
+    matched = {"chamfer": chamfer[1], "distortion": distortion[1]}
+    other = {"chamfer": chamfer[0], "distortion": distortion[0]}
+    assert prefer_chamfer(matched, other, 0.75, 2.0) is expected
+
+
+def _complete_pair(n: int = 400) -> PointCloudPair:
+    gen = torch.Generator().manual_seed(0)
+    src = torch.rand(n, 3, generator=gen) * torch.tensor([0.5, 0.3, 0.2])
+    tgt = src + torch.tensor([0.02, 0.0, 0.01])
+    return PointCloudPair(src=src, tgt=tgt[torch.randperm(n, generator=gen)])
+
+
+def test_backend_drops_consistently_wrong_matches_on_complete_surfaces():
+    """Matches that all fold one half of the source onto the other (smooth and mutually consistent, so the robust
+    fit trusts them) against two complete copies of one surface: chamfer-only explains the data better and is
+    less distorted, and the back-end returns it, saying why."""
+    pair = _complete_pair()
+    idx = torch.arange(0, 400, 4)
+    src_l = pair.src[idx]
+    folded = src_l.clone()
+    folded[:, 0] = 0.25 - (folded[:, 0] - 0.25).abs() * 0.2 + 0.02
+    corr = Correspondences(idx, idx.clone(), src_l, folded, torch.ones(len(idx)))
+    options = {"max_iters": 40, "levels": 5}
+    with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
+        fitted = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+    diag = fitted.diagnostics
+    sel = diag["selection"]
+    assert sel["chosen"] == "chamfer" and diag["fallback"].startswith("chamfer: the chamfer-only fit")
+    assert sel["signals"]["chamfer"]["chamfer"] <= 0.75 * sel["signals"]["matched"]["chamfer"]
+    chamfer_only = NDPBackend({**options, "select_against_chamfer": False}, device="cpu", seed=0).fit(pair, None)
+    with torch.no_grad():
+        assert torch.equal(fitted.warp(pair.src), chamfer_only.warp(pair.src))
+
+
+def test_backend_keeps_exact_matches_and_can_be_switched_off():
+    pair = _complete_pair()
+    idx = torch.arange(0, 400, 2)
+    corr = Correspondences(idx, idx.clone(), pair.src[idx], pair.src[idx] + torch.tensor([0.02, 0.0, 0.01]),
+                           torch.ones(len(idx)))
+    fitted = NDPBackend({"max_iters": 40, "levels": 5}, device="cpu", seed=0).fit(pair, corr)
+    assert fitted.diagnostics["selection"]["chosen"] == "matched" and fitted.diagnostics["fallback"] is None
+    off = NDPBackend({"max_iters": 40, "levels": 5, "select_against_chamfer": False}, device="cpu", seed=0)
+    assert "selection" not in off.fit(pair, corr).diagnostics
