@@ -281,12 +281,14 @@ def cmd_demo(args) -> int:
                  f"({config['matcher']['name']} + {config['backend']['name']}, "
                  f"{result.timings['total']:.1f} s); outputs in {out}/")
     if config["matcher"]["name"] != "none" and not args.no_compare:
-        _print(args, _demo_comparison(config, done["pair"], after, result.diagnostics["seed"]))
+        _print(args, _demo_comparison(config, done["pair"], after, result.diagnostics["seed"],
+                                      (result.diagnostics.get("backend") or {}).get("fallback")))
     return 0
 
 
-def _demo_comparison(config: dict, pair, epe: float, seed: int) -> str:
-    """One line: the same pair and back-end with ``--matcher none`` (chamfer only), so the matches' worth is seen."""
+def _demo_comparison(config: dict, pair, epe: float, seed: int, fallback: str | None = None) -> str:
+    """One line: the same pair and back-end with ``--matcher none`` (chamfer only), so the matches' worth is seen;
+    ``fallback``: the back-end's reason for returning its chamfer-only fit instead of the matched one, if it did."""
     import copy
 
     from .pipeline import Pipeline
@@ -297,6 +299,8 @@ def _demo_comparison(config: dict, pair, epe: float, seed: int) -> str:
     ratio = epe / baseline if baseline > 0 else float("inf")
     verdict = (f"the matches made it {ratio:.2f}x worse" if ratio > 1.0 else f"the matches made it {1 / ratio:.2f}x better"
                if ratio < 1.0 else "the matches changed nothing")
+    if fallback:
+        verdict += f"; the back-end kept its chamfer-only fit, {fallback.removeprefix('chamfer: ')}"
     return (f"compare: --matcher none on the same pair gives EPE {baseline * 1000:.1f} mm; "
             f"{config['matcher']['name']}: {epe * 1000:.1f} mm ({verdict})")
 

@@ -39,12 +39,22 @@ def test_demo_loads_the_shipped_weights_named_by_the_model_card(demo_run):
     assert matcher["weights_sha256"] == file_sha256(demo_run["weights"]) == _card_sha256(card)
 
 
-def test_demo_uses_its_correspondences(demo_run):
-    """No chamfer fallback: the back-end fitted with the matches (an untrained matcher's matches fall back)."""
-    diagnostics = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]
-    assert diagnostics["backend"]["fallback"] is None
-    assert diagnostics["backend"]["landmarks_trusted"] >= diagnostics["backend"]["config"]["min_trusted_landmarks"]
-    assert diagnostics["num_correspondences_kept"] >= 8
+def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
+    """The back-end fitted with the matches (an untrained matcher's matches fall back before any choice) and
+    then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals."""
+    from ndp.select import prefer_chamfer
+
+    backend = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]["backend"]
+    selection = backend["selection"]
+    assert selection["matched_fit"]["landmarks_trusted"] >= backend["config"]["min_trusted_landmarks"]
+    signals = selection["signals"]
+    chose_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], selection["chamfer_ratio"],
+                                   selection["distortion_ratio"])
+    assert selection["chosen"] == ("chamfer" if chose_chamfer else "matched")
+    if chose_chamfer:
+        assert backend["fallback"].startswith("chamfer: the chamfer-only fit explains the surfaces better")
+    else:
+        assert backend["fallback"] is None
 
 
 def test_demo_improves_the_pair_and_prints_how_it_compares_with_matcher_none(demo_run):
@@ -57,6 +67,13 @@ def test_demo_improves_the_pair_and_prints_how_it_compares_with_matcher_none(dem
     assert after < 0.5 * before, line
     compare = [ln for ln in stdout.splitlines() if ln.startswith("compare:")]
     assert len(compare) == 1, stdout
+    fallback = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]["backend"]["fallback"]
+    if fallback:  # the chamfer-only fit was kept: it is exactly what --matcher none gives, and the line says why
+        found = re.search(r"--matcher none on the same pair gives EPE ([0-9.]+) mm; diffpcr: ([0-9.]+) mm \(the "
+                          r"matches changed nothing; the back-end kept its chamfer-only fit, (.+)\)$", compare[0])
+        assert found and fallback.endswith(found.group(3)), compare[0]
+        assert float(found.group(1)) == float(found.group(2)) == pytest.approx(after, abs=0.05)
+        return
     found = re.search(r"--matcher none on the same pair gives EPE ([0-9.]+) mm; diffpcr: ([0-9.]+) mm \(the matches "
                       r"made it ([0-9.]+)x (worse|better)\)", compare[0])
     assert found, compare[0]
