@@ -6,13 +6,15 @@ an oblique one) and shifted by half the source's largest side. Each variant is w
 folder (``--cache``, default out/variants_cache) and registered by ``nonrigid run`` with the default
 pipeline, exactly as a user would; EPE is in metres (the pipeline reports metrics in metres whatever
 the file units). The checks are the users'-scans issue's: units within 1.1x and poses within 1.5x of
-the metre EPE.
+the metre EPE. ``--repeats R`` runs every variant with the seeds ``seed .. seed + R - 1`` and compares the medians
+(one run moves by tens of percent with the seed and with the input's last bits, as the mm and cm files show).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import statistics
 import time
 from pathlib import Path
 from typing import Optional
@@ -67,26 +69,38 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
     if not (cactus / "cactus5.ply").is_file():
         return {"skipped": f"no {cactus}/cactus5.ply"}
     cache = Path(options.get("cache") or "out/variants_cache")
+    seeds = [int(config.get("seed", 0)) + r for r in range(max(1, int(repeats)))]
     rows = {}
     for label, factor, axis, degrees in VARIANTS:
         folder = cache / label.replace(" ", "_")
         src, tgt = write_variant(cactus / "cactus5.ply", cactus / "cactus13.ply", folder, factor, axis, degrees)
-        cmd = [sys.executable, "-m", "nonrigid", "run", "--source", str(src), "--target", str(tgt),
-               "--out", str(folder / "run"), "--no-preview", "--quiet", "--seed", str(config.get("seed", 0))]
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        seconds = time.perf_counter() - t0
-        if proc.returncode != 0:
-            rows[label] = {"error": (proc.stderr.strip().splitlines() or ["?"])[-1], "seconds": seconds}
+        runs = []
+        for seed in seeds:
+            cmd = [sys.executable, "-m", "nonrigid", "run", "--source", str(src), "--target", str(tgt),
+                   "--out", str(folder / "run"), "--no-preview", "--quiet", "--seed", str(seed)]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            seconds = time.perf_counter() - t0
+            if proc.returncode != 0:
+                runs.append({"error": (proc.stderr.strip().splitlines() or ["?"])[-1], "seconds": seconds})
+                break
+            report = json.loads((folder / "run" / "report.json").read_text())
+            rigid = report["diagnostics"].get("rigid_init", {})
+            runs.append({"EPE": report["metrics"]["EPE"], "AccR": report["metrics"]["AccR"], "seconds": seconds,
+                         "units": report["diagnostics"].get("normalize", {}).get("units"),
+                         "rigid_init": rigid.get("chosen"), "rigid_angle_deg": rigid.get("angle_deg")})
+            if not quiet:
+                print(f"variants: {label}, seed {seed}: EPE {runs[-1]['EPE'] * 1000:.1f} mm ({seconds:.0f} s, units "
+                      f"{runs[-1]['units']}, rigid init {runs[-1]['rigid_init']})", flush=True)
+        failed = [r for r in runs if "error" in r]
+        if failed:
+            rows[label] = failed[0]
             continue
-        report = json.loads((folder / "run" / "report.json").read_text())
-        rigid = report["diagnostics"].get("rigid_init", {})
-        rows[label] = {"EPE": report["metrics"]["EPE"], "AccR": report["metrics"]["AccR"], "seconds": seconds,
-                       "units": report["diagnostics"].get("normalize", {}).get("units"),
-                       "rigid_init": rigid.get("chosen"), "rigid_angle_deg": rigid.get("angle_deg")}
-        if not quiet:
-            print(f"variants: {label}: EPE {rows[label]['EPE'] * 1000:.1f} mm ({seconds:.0f} s, units "
-                  f"{rows[label]['units']}, rigid init {rows[label]['rigid_init']})", flush=True)
+        rows[label] = {**runs[0], "EPE": statistics.median(r["EPE"] for r in runs),
+                       "AccR": statistics.median(r["AccR"] for r in runs),
+                       "seconds": statistics.median(r["seconds"] for r in runs),
+                       "EPE_per_seed": dict(zip(seeds, (r["EPE"] for r in runs))),
+                       "rigid_init_per_seed": dict(zip(seeds, (r["rigid_init"] for r in runs)))}
     base = rows.get("metres", {}).get("EPE")
     checks = []
     for label, factor, axis, _ in VARIANTS[1:]:
