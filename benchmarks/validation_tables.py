@@ -53,7 +53,7 @@ CACTUS_VAL_POSES = ((6, 11), (7, 14), (15, 18), (9, 17))
 """Cactus pose pairs for validation: none is a results-page pair (benchmarks.results.CACTUS_POSE_PAIRS) or uses a
 pose of the tuning pair 5 -> 13."""
 
-SELECT_RATIOS = ((0.75, 2.0), (0.75, 1.5), (0.75, 3.0), (0.5, 2.0), (0.9, 2.0), (1.0, 1.0))
+SELECT_RATIOS = ((0.5, 1.0), (0.75, 1.0), (0.9, 1.0), (0.5, 1.5), (0.75, 1.5), (0.5, 2.0), (0.75, 2.0), (0.75, 3.0))
 """(select_chamfer_ratio, select_distortion_ratio) rows of the ``select`` table; the first is the default."""
 
 
@@ -171,9 +171,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     import tempfile
     import warnings
 
-    import numpy as np
-
-    from ndp.select import fit_signals, prefer_chamfer
+    from ndp.select import fit_signals
     from nonrigid.io import load_4dmatch_npz
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
@@ -205,6 +203,17 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
             log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
                 f"{row['matched']['distortion']:.3f}), chamfer-only {row['chamfer']['EPE']:.4f} m "
                 f"({row['chamfer']['distortion']:.3f})")
+    return {"pairs": rows, **select_rules(rows)}
+
+
+def select_rules(rows: list) -> dict:
+    """``{"rules", "means"}`` of the ``select`` table's rows: every rule of :data:`SELECT_RATIOS` applied to them
+    (which fit it picks, the mean EPE / AccR of the picks, how often it picks the better fit) and the means of
+    always one fit and of the better of the two (the oracle, no rule reaches more)."""
+    import numpy as np
+
+    from ndp.select import prefer_chamfer
+
     rules = {}
     for chamfer_ratio, distortion_ratio in SELECT_RATIOS:
         chosen = ["chamfer" if prefer_chamfer(r["matched"], r["chamfer"], chamfer_ratio, distortion_ratio)
@@ -216,9 +225,9 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
         }
     means = {label: {"EPE": float(np.mean([r[label]["EPE"] for r in rows])),
-                     "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in fits}
+                     "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in ("matched", "chamfer")}
     means["oracle"] = {"EPE": float(np.mean([min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r in rows]))}
-    return {"pairs": rows, "rules": rules, "means": means}
+    return {"rules": rules, "means": means}
 
 
 def markdown(kind: str, table: dict) -> str:
@@ -266,6 +275,8 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("--out", required=True, help="JSON file to write")
     parser.add_argument("--testdata", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "testdata"),
                         help="folder with cactus/ (select: the cactus validation poses; skipped when absent)")
+    parser.add_argument("--every", type=int, default=5,
+                        help="ndp / select: every N-th of the model card's validation pairs (default 5; 1: all 35)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     from nonrigid.errors import InputError
@@ -275,9 +286,11 @@ def main(argv: Optional[list] = None) -> int:
     started = time.time()
     try:
         if args.table == "select":
-            body = select_table(args.data, args.weights, log, Path(args.testdata))
+            body = select_table(args.data, args.weights, log, Path(args.testdata), every=args.every)
+        elif args.table == "ndp":
+            body = ndp_table(args.data, args.weights, log, every=args.every)
         else:
-            body = (matcher_table if args.table == "matcher" else ndp_table)(args.data, args.weights, log)
+            body = matcher_table(args.data, args.weights, log)
         table = {**_header(argv), **body}
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -107,9 +107,9 @@ class NDPConfig:
     select_against_chamfer: bool = False
     """With correspondences, also fit chamfer-only NDP and keep it instead when it explains the data clearly
     better without more distortion (ndp/select.py): the matches then cannot make a complete-surface pair worse."""
-    select_chamfer_ratio: float = 0.75
+    select_chamfer_ratio: float = 0.5
     """The chamfer-only fit must reach at most this times the matched fit's two-way chamfer (ndp/select.py)."""
-    select_distortion_ratio: float = 2.0
+    select_distortion_ratio: float = 1.0
     """... and at most this times its local distortion (ndp/select.py)."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""

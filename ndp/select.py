@@ -11,10 +11,10 @@ measured on the warped source and the target, no ground truth:
 - **distortion**: the mean relative change of the lengths of the source's k-nearest-neighbour edges,
   mean |‖w_i − w_j‖ − ‖p_i − p_j‖| / ‖p_i − p_j‖ (0 for any rigid motion, |s − 1| for a scaling by s).
 
-The chamfer-only fit replaces the matched one when it explains the data clearly better *and* is not much more
+The chamfer-only fit replaces the matched one when it explains the data clearly better *and* is no more
 distorted: ``chamfer_c ≤ chamfer_ratio · chamfer_m`` and ``distortion_c ≤ distortion_ratio · distortion_m``.
-A chamfer fit that squeezes a partial view into another has several times the distortion of the matched fit; one
-of two complete scans does not. The ratios (0.75 and 2.0) were chosen on validation pairs only (docs/PRUNING.md).
+A chamfer fit that squeezes a partial view into another is usually more distorted than the matched fit; one of two
+complete scans is not. The ratios (0.5 and 1.0) were chosen on validation pairs only (docs/PRUNING.md).
 """
 
 from __future__ import annotations

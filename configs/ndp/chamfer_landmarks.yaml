@@ -40,8 +40,8 @@
 #   min_trusted_landmarks: 0
 #   trust_factor: 2.0
 #   select_against_chamfer: false
-#   select_chamfer_ratio: 0.75
-#   select_distortion_ratio: 2.0
+#   select_chamfer_ratio: 0.5
+#   select_distortion_ratio: 1.0
 #   use_confidence: false
 #   min_landmarks: 3
 backend:
