@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .options import repeat_seeds
+
 __all__ = ["bench_large", "subdivide_pair", "write_case", "measure_run", "run_command", "SUBDIVISIONS"]
 
 SUBDIVISIONS = 4
@@ -140,7 +142,7 @@ def bench_large(config: dict, repeats: int, testdata: Path, quiet: bool, options
     testdata = Path(testdata)
     if not (testdata / "cactus" / SOURCE).is_file():
         return {"skipped": f"{testdata / 'cactus' / SOURCE} not found"}
-    seeds = [int(config.get("seed", 0)) + r for r in range(max(1, int(repeats)))]
+    seeds = repeat_seeds(config, repeats)
     scratch = Path(tempfile.mkdtemp(prefix="nonrigid-large-"))
     try:
         for seed in seeds:

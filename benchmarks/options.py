@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["add_bench_options", "data_folders"]
+__all__ = ["add_bench_options", "data_folders", "repeat_seeds"]
 
 
 def add_bench_options(parser: argparse.ArgumentParser) -> None:
@@ -39,3 +39,8 @@ def data_folders(options: dict) -> dict:
     """``{"4dmatch": folder, "4dlomatch": folder}`` for the ``--data-*`` options that were given."""
     return {name: options[key] for name, key in (("4dmatch", "data_4dmatch"), ("4dlomatch", "data_4dlomatch"))
             if options.get(key)}
+
+
+def repeat_seeds(config: dict, repeats: int) -> list[int]:
+    """The seeds of ``--repeats R`` for benchmarks that rerun a case per seed: ``seed .. seed + R - 1`` (at least one)."""
+    return [int(config.get("seed", 0)) + r for r in range(max(1, int(repeats)))]

@@ -21,6 +21,8 @@ from typing import Optional
 
 import numpy as np
 
+from .options import repeat_seeds
+
 __all__ = ["VARIANTS", "bench_variants", "write_variant"]
 
 AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "oblique": (1.0, 2.0, 3.0)}
@@ -69,7 +71,7 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
     if not (cactus / "cactus5.ply").is_file():
         return {"skipped": f"no {cactus}/cactus5.ply"}
     cache = Path(options.get("cache") or "out/variants_cache")
-    seeds = [int(config.get("seed", 0)) + r for r in range(max(1, int(repeats)))]
+    seeds = repeat_seeds(config, repeats)
     rows = {}
     for label, factor, axis, degrees in VARIANTS:
         folder = cache / label.replace(" ", "_")
