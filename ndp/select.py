@@ -23,28 +23,24 @@ from typing import Callable
 
 import torch
 
+from nonrigid.metrics import chamfer_l1
+from nonrigid.ops.knn import knn
+
 __all__ = ["fit_signals", "prefer_chamfer", "knn_indices"]
 
 
-def knn_indices(points: torch.Tensor, k: int, chunk: int = 2048) -> torch.Tensor:
-    """(N, k) indices of each point's k nearest other points (squared distances by direct differences)."""
+def knn_indices(points: torch.Tensor, k: int, chunk: int = 4096) -> torch.Tensor:
+    """(N, k) indices of each point's k nearest other points (:func:`nonrigid.ops.knn.knn` of the cloud with
+    itself, k + 1 neighbours, the point's own index dropped)."""
     n = points.shape[0]
     k = min(int(k), n - 1)
     if k < 1:
         return points.new_zeros((n, 0), dtype=torch.long)
-    out = []
-    for start in range(0, n, chunk):
-        q = points[start:start + chunk]
-        d = torch.cdist(q, points, compute_mode="donot_use_mm_for_euclid_dist")
-        rows = torch.arange(q.shape[0], device=points.device)
-        d[rows, rows + start] = float("inf")  # not its own neighbour
-        out.append(d.topk(k, dim=1, largest=False).indices)
-    return torch.cat(out)
-
-
-def _nearest_distance(query: torch.Tensor, ref: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
-    return torch.cat([torch.cdist(query[s:s + chunk], ref, compute_mode="donot_use_mm_for_euclid_dist").min(dim=1).values
-                      for s in range(0, query.shape[0], chunk)])
+    idx = knn(points, points, k=k + 1, chunk=chunk).idx
+    keep = idx != torch.arange(n, device=idx.device)[:, None]
+    # a point among more than k + 1 exact duplicates may miss its own index: drop the farthest instead
+    keep[:, -1] &= ~keep.all(dim=1)
+    return idx[keep].view(n, k)
 
 
 def _subset(count: int, samples: int, gen: torch.Generator) -> torch.Tensor:
@@ -65,7 +61,7 @@ def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tens
     p = src[_subset(src.shape[0], samples, gen).to(src.device)]
     t = tgt[_subset(tgt.shape[0], samples, gen).to(tgt.device)].to(p.dtype)
     w = warp(p).to(p.dtype)
-    chamfer = 0.5 * (_nearest_distance(w, t).mean() + _nearest_distance(t, w).mean())
+    chamfer = 0.5 * chamfer_l1(w, t)  # the mean of the two directions' means
     nbr = knn_indices(p, k)
     if nbr.shape[1] == 0:
         distortion = torch.zeros((), dtype=p.dtype)
