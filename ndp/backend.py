@@ -88,11 +88,13 @@ class NDPBackend:
         options["loss"] = "chamfer"
         return NDPConfig.from_options(self._with_seed(options))
 
-    def _select_against_chamfer(self, src: torch.Tensor, tgt: torch.Tensor, matched, cfg: NDPConfig):
-        """Fit chamfer-only too and keep whichever fit ndp/select.py prefers: (optimiser result, diagnostics)."""
+    def _select_against_chamfer(self, src: torch.Tensor, tgt: torch.Tensor, matched, cfg: NDPConfig,
+                                chamfer_cfg: NDPConfig):
+        """Fit chamfer-only (``chamfer_cfg``) too and keep whichever fit ndp/select.py prefers: (optimiser result,
+        diagnostics)."""
         from .select import fit_signals, prefer_chamfer
 
-        chamfer = NDPOptimizer(self._chamfer_config()).fit(src, tgt)
+        chamfer = NDPOptimizer(chamfer_cfg).fit(src, tgt)
         signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed)
                    for name, result in (("matched", matched), ("chamfer", chamfer))}
         use_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], cfg.select_chamfer_ratio,
@@ -140,9 +142,10 @@ class NDPBackend:
                             f"min_trusted_landmarks={cfg.min_trusted_landmarks})")
         selection = None
         if fallback is None and src_l is not None and cfg.select_against_chamfer and not user_only:
-            result, selection = self._select_against_chamfer(src, tgt, result, cfg)
-            if selection["chosen"] == "chamfer":
-                preset = DEFAULT_CHAMFER_PRESET
+            chamfer_cfg = self._chamfer_config()
+            result, selection = self._select_against_chamfer(src, tgt, result, cfg, chamfer_cfg)
+            if selection["chosen"] == "chamfer":  # the report names the config the kept fit was made with
+                cfg, preset = chamfer_cfg, DEFAULT_CHAMFER_PRESET
         if fallback is not None:
             # Too few trustworthy matches: the result chamfer-only NDP gives (--matcher none), so that a bad
             # set of correspondences can never make the registration worse than ignoring it.

@@ -110,6 +110,7 @@ def test_backend_drops_consistently_wrong_matches_on_complete_surfaces():
     diag = fitted.diagnostics
     sel = diag["selection"]
     assert sel["chosen"] == "chamfer" and diag["fallback"].startswith("chamfer: the chamfer-only fit")
+    assert diag["preset"] == "reference_consecutive" and diag["config"]["loss"] == "chamfer"
     assert sel["signals"]["chamfer"]["chamfer"] <= 0.75 * sel["signals"]["matched"]["chamfer"]
     chamfer_only = NDPBackend({**options, "select_against_chamfer": False}, device="cpu", seed=0).fit(pair, None)
     with torch.no_grad():

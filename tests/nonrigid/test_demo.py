@@ -42,17 +42,19 @@ def test_demo_loads_the_shipped_weights_named_by_the_model_card(demo_run):
 def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     """The back-end fitted with the matches (an untrained matcher's matches fall back before any choice) and
     then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals."""
+    from ndp.config import preset
     from ndp.select import prefer_chamfer
 
     backend = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]["backend"]
     selection = backend["selection"]
-    assert selection["matched_fit"]["landmarks_trusted"] >= backend["config"]["min_trusted_landmarks"]
+    assert selection["matched_fit"]["landmarks_trusted"] >= preset("robust").min_trusted_landmarks
     signals = selection["signals"]
     chose_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], selection["chamfer_ratio"],
                                    selection["distortion_ratio"])
     assert selection["chosen"] == ("chamfer" if chose_chamfer else "matched")
     if chose_chamfer:
         assert backend["fallback"].startswith("chamfer: the chamfer-only fit explains the surfaces better")
+        assert backend["preset"] == "reference_consecutive" and backend["config"]["loss"] == "chamfer"
     else:
         assert backend["fallback"] is None
 
