@@ -54,7 +54,8 @@ CACTUS_VAL_POSES = ((6, 11), (7, 14), (15, 18), (9, 17))
 pose of the tuning pair 5 -> 13."""
 
 SELECT_RATIOS = ((0.5, 1.0), (0.75, 1.0), (0.9, 1.0), (0.5, 1.5), (0.75, 1.5), (0.5, 2.0), (0.75, 2.0), (0.75, 3.0))
-"""(select_chamfer_ratio, select_distortion_ratio) rows of the ``select`` table; the first is the default."""
+"""(select_chamfer_ratio, select_distortion_ratio) rows of the ``select`` table; the ``robust`` preset's pair (the
+default, marked in the table) must be among them."""
 
 
 def validation_pairs(folders: list) -> list:
@@ -212,14 +213,20 @@ def select_rules(rows: list) -> dict:
     always one fit and of the better of the two (the oracle, no rule reaches more)."""
     import numpy as np
 
+    from ndp.config import preset
     from ndp.select import prefer_chamfer
 
+    robust = preset("robust")
+    default = (robust.select_chamfer_ratio, robust.select_distortion_ratio)
+    if default not in SELECT_RATIOS:
+        raise ValueError(f"SELECT_RATIOS lacks the robust preset's ratios {default}")
     rules = {}
     for chamfer_ratio, distortion_ratio in SELECT_RATIOS:
         chosen = ["chamfer" if prefer_chamfer(r["matched"], r["chamfer"], chamfer_ratio, distortion_ratio)
                   else "matched" for r in rows]
         rules[f"{chamfer_ratio:g} / {distortion_ratio:g}"] = {
             "chamfer_ratio": chamfer_ratio, "distortion_ratio": distortion_ratio, "chosen": chosen,
+            "default": (chamfer_ratio, distortion_ratio) == default,
             "EPE": float(np.mean([r[c]["EPE"] for r, c in zip(rows, chosen)])),
             "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
@@ -234,7 +241,7 @@ def markdown(kind: str, table: dict) -> str:
     if kind == "select":
         lines = ["| pair | matches | matched fit EPE | distortion | chamfer | chamfer-only EPE | distortion | chamfer "
                  "| chosen |", "|---|---|---|---|---|---|---|---|---|"]
-        default = next(iter(table["rules"].values()))
+        default = next(rule for rule in table["rules"].values() if rule["default"])
         for row, chosen in zip(table["pairs"], default["chosen"]):
             m, c = row["matched"], row["chamfer"]
             lines.append(f"| {row['kind']}: {row['pair']} | {row['matches']} | {m['EPE'] * 1000:.1f} mm | "
@@ -244,7 +251,8 @@ def markdown(kind: str, table: dict) -> str:
                   "better fit |", "|---|---|---|---|"]
         n = len(table["pairs"])
         for label, rule in table["rules"].items():
-            lines.append(f"| {label} | {rule['EPE'] * 1000:.1f} mm | {rule['AccR']:.1f} % | {rule['best_of_two']} of {n} |")
+            name = f"**{label} (default)**" if rule["default"] else label
+            lines.append(f"| {name} | {rule['EPE'] * 1000:.1f} mm | {rule['AccR']:.1f} % | {rule['best_of_two']} of {n} |")
         for label, mean in table["means"].items():
             lines.append(f"| always {label} | {mean['EPE'] * 1000:.1f} mm | "
                          f"{mean.get('AccR', float('nan')):.1f} % | |")
