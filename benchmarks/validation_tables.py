@@ -53,9 +53,14 @@ CACTUS_VAL_POSES = ((6, 11), (7, 14), (15, 18), (9, 17))
 """Cactus pose pairs for validation: none is a results-page pair (benchmarks.results.CACTUS_POSE_PAIRS) or uses a
 pose of the tuning pair 5 -> 13."""
 
-SELECT_RATIOS = ((0.5, 1.0), (0.75, 1.0), (0.9, 1.0), (0.5, 1.5), (0.75, 1.5), (0.5, 2.0), (0.75, 2.0), (0.75, 3.0))
-"""(select_chamfer_ratio, select_distortion_ratio) rows of the ``select`` table; the ``robust`` preset's pair (the
-default, marked in the table) must be among them."""
+SELECT_RATIOS = ((0.5, 1.0, None), (0.75, 1.0, None), (0.9, 1.0, None), (0.5, 1.5, None), (0.75, 1.5, None),
+                 (0.5, 2.0, None), (0.75, 2.0, None), (0.75, 3.0, None),
+                 (0.5, 1.0, 0.7), (0.5, 1.0, 0.8), (0.5, 1.0, 0.9), (0.5, 1.0, 1.0),
+                 (0.75, 1.0, 0.7), (0.75, 1.0, 0.8), (0.75, 1.0, 0.9), (0.75, 1.0, 1.0),
+                 (0.5, None, 0.8), (0.75, None, 0.8), (0.5, None, 0.9))
+"""(select_chamfer_ratio, select_distortion_ratio, select_agreement_ratio) rows of the ``select`` table (None: that
+test off; ndp.select.prefer_chamfer: the chamfer test, and the distortion test or the agreement test); the
+``robust`` preset's triple (the default, marked in the table) must be among them."""
 
 
 def validation_pairs(folders: list) -> list:
@@ -193,18 +198,34 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                 warnings.simplefilter("ignore")
                 corr = matcher.matcher.match(pair)
             row = {"kind": kind, "pair": name, "matches": len(corr)}
+            # agreement is measured on the correspondences the back-end fits (the pruner's, positive confidence)
+            # within the matched fit's trust radius, as NDPBackend does
+            torch.manual_seed(seed)
+            with torch.no_grad():
+                pruned = fits["matched"].pruner.prune(pair, corr)
+            keep = pruned.confidence > 0
+            landmarks = (pruned.src_points[keep].float(), pruned.tgt_points[keep].float())
+            radius = None
             for label, pipeline in fits.items():
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     result = pipeline.register(pair, corr if label == "matched" else None, seed=seed)
-                signals = fit_signals(pair.src.float(), pair.tgt.float(), result.deformation.warp, seed=seed)
+                if label == "matched":
+                    radius = result.diagnostics.get("backend", {}).get("trust_radius")
+                signals = fit_signals(pair.src.float(), pair.tgt.float(), result.deformation.warp, seed=seed,
+                                      landmarks=landmarks, radius=radius)
                 row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,
                               "fallback": result.diagnostics.get("backend", {}).get("fallback")}
             rows.append(row)
             log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
-                f"{row['matched']['distortion']:.3f}), chamfer-only {row['chamfer']['EPE']:.4f} m "
-                f"({row['chamfer']['distortion']:.3f})")
+                f"{row['matched']['distortion']:.3f}, agreement {row['matched']['agreement']}), chamfer-only "
+                f"{row['chamfer']['EPE']:.4f} m ({row['chamfer']['distortion']:.3f}, {row['chamfer']['agreement']})")
     return {"pairs": rows, **select_rules(rows)}
+
+
+def rule_label(chamfer_ratio: float, distortion_ratio: Optional[float], agreement_ratio: Optional[float]) -> str:
+    """"chamfer / distortion / agreement" ratios of one rule, "-" for a test that is off."""
+    return " / ".join("-" if v is None else f"{v:g}" for v in (chamfer_ratio, distortion_ratio, agreement_ratio))
 
 
 def select_rules(rows: list) -> dict:
@@ -217,16 +238,18 @@ def select_rules(rows: list) -> dict:
     from ndp.select import prefer_chamfer
 
     robust = preset("robust")
-    default = (robust.select_chamfer_ratio, robust.select_distortion_ratio)
+    default = (robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
     if default not in SELECT_RATIOS:
         raise ValueError(f"SELECT_RATIOS lacks the robust preset's ratios {default}")
     rules = {}
-    for chamfer_ratio, distortion_ratio in SELECT_RATIOS:
-        chosen = ["chamfer" if prefer_chamfer(r["matched"], r["chamfer"], chamfer_ratio, distortion_ratio)
+    for chamfer_ratio, distortion_ratio, agreement_ratio in SELECT_RATIOS:
+        chosen = ["chamfer" if prefer_chamfer(r["matched"], r["chamfer"], chamfer_ratio, distortion_ratio,
+                                              agreement_ratio)
                   else "matched" for r in rows]
-        rules[f"{chamfer_ratio:g} / {distortion_ratio:g}"] = {
-            "chamfer_ratio": chamfer_ratio, "distortion_ratio": distortion_ratio, "chosen": chosen,
-            "default": (chamfer_ratio, distortion_ratio) == default,
+        rules[rule_label(chamfer_ratio, distortion_ratio, agreement_ratio)] = {
+            "chamfer_ratio": chamfer_ratio, "distortion_ratio": distortion_ratio,
+            "agreement_ratio": agreement_ratio, "chosen": chosen,
+            "default": (chamfer_ratio, distortion_ratio, agreement_ratio) == default,
             "EPE": float(np.mean([r[c]["EPE"] for r, c in zip(rows, chosen)])),
             "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
@@ -239,16 +262,21 @@ def select_rules(rows: list) -> dict:
 
 def markdown(kind: str, table: dict) -> str:
     if kind == "select":
-        lines = ["| pair | matches | matched fit EPE | distortion | chamfer | chamfer-only EPE | distortion | chamfer "
-                 "| chosen |", "|---|---|---|---|---|---|---|---|---|"]
+        lines = ["| pair | matches | matched fit EPE | distortion | chamfer | agreement | chamfer-only EPE | "
+                 "distortion | chamfer | agreement | chosen |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         default = next(rule for rule in table["rules"].values() if rule["default"])
+
+        def agreement(signals: dict) -> str:
+            return "–" if signals.get("agreement") is None else f"{signals['agreement']:.2f}"
+
         for row, chosen in zip(table["pairs"], default["chosen"]):
             m, c = row["matched"], row["chamfer"]
             lines.append(f"| {row['kind']}: {row['pair']} | {row['matches']} | {m['EPE'] * 1000:.1f} mm | "
-                         f"{m['distortion']:.3f} | {m['chamfer'] * 1000:.1f} mm | {c['EPE'] * 1000:.1f} mm | "
-                         f"{c['distortion']:.3f} | {c['chamfer'] * 1000:.1f} mm | {chosen} |")
-        lines += ["", "| rule (chamfer ratio / distortion ratio) | mean EPE | mean AccR | pairs where it picks the "
-                  "better fit |", "|---|---|---|---|"]
+                         f"{m['distortion']:.3f} | {m['chamfer'] * 1000:.1f} mm | {agreement(m)} | "
+                         f"{c['EPE'] * 1000:.1f} mm | {c['distortion']:.3f} | {c['chamfer'] * 1000:.1f} mm | "
+                         f"{agreement(c)} | {chosen} |")
+        lines += ["", "| rule (chamfer / distortion / agreement ratio; - off) | mean EPE | mean AccR | pairs where it "
+                  "picks the better fit |", "|---|---|---|---|"]
         n = len(table["pairs"])
         for label, rule in table["rules"].items():
             name = f"**{label} (default)**" if rule["default"] else label

@@ -88,23 +88,37 @@ class NDPBackend:
         options["loss"] = "chamfer"
         return NDPConfig.from_options(self._with_seed(options))
 
-    def _select_against_chamfer(self, src: torch.Tensor, tgt: torch.Tensor, matched, cfg: NDPConfig,
+    def _select_against_chamfer(self, src: torch.Tensor, tgt: torch.Tensor, src_l: torch.Tensor,
+                                tgt_l: torch.Tensor, weights: torch.Tensor, matched, cfg: NDPConfig,
                                 chamfer_cfg: NDPConfig):
         """Fit chamfer-only (``chamfer_cfg``) too and keep whichever fit ndp/select.py prefers: (optimiser result,
         diagnostics)."""
         from .select import fit_signals, prefer_chamfer
 
         chamfer = NDPOptimizer(chamfer_cfg).fit(src, tgt)
-        signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed)
+        # agreement: the correspondences the matched fit used (positive weight), within its trust radius
+        keep = weights > 0 if cfg.use_confidence else torch.ones_like(weights, dtype=torch.bool)
+        radius = matched.diagnostics.get("trust_radius")
+        landmarks = (src_l[keep], tgt_l[keep])
+        signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed, landmarks=landmarks,
+                                     radius=radius)
                    for name, result in (("matched", matched), ("chamfer", chamfer))}
         use_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], cfg.select_chamfer_ratio,
-                                     cfg.select_distortion_ratio)
+                                     cfg.select_distortion_ratio, cfg.select_agreement_ratio)
         m, c = signals["matched"], signals["chamfer"]
-        reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} against "
-                  f"{m['chamfer']:.4g} m) without more distortion ({c['distortion']:.3g} against "
-                  f"{m['distortion']:.3g})" if use_chamfer else None)
+        reason = None
+        if use_chamfer:
+            undistorted = (cfg.select_distortion_ratio is not None
+                           and c["distortion"] <= cfg.select_distortion_ratio * m["distortion"])
+            why = (f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})" if undistorted
+                   else f"and keeps the matched fit's inliers ({c['agreement']:.0%} of the matches within "
+                        f"{radius:.3g} m, against {m['agreement']:.0%})" if c.get("agreement") is not None
+                   else "")
+            reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} "
+                      f"against {m['chamfer']:.4g} m) {why}").rstrip()
         selection = {"chosen": "chamfer" if use_chamfer else "matched", "signals": signals, "reason": reason,
                      "chamfer_ratio": cfg.select_chamfer_ratio, "distortion_ratio": cfg.select_distortion_ratio,
+                     "agreement_ratio": cfg.select_agreement_ratio, "agreement_radius": radius,
                      "matched_fit": {k: matched.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted",
                                                                               "trust_radius", "robust_scale")}}
         if use_chamfer:
@@ -143,7 +157,8 @@ class NDPBackend:
         selection = None
         if fallback is None and src_l is not None and cfg.select_against_chamfer and not user_only:
             chamfer_cfg = self._chamfer_config()
-            result, selection = self._select_against_chamfer(src, tgt, result, cfg, chamfer_cfg)
+            result, selection = self._select_against_chamfer(src, tgt, src_l, tgt_l, weights, result, cfg,
+                                                             chamfer_cfg)
             if selection["chosen"] == "chamfer":  # the report names the config the kept fit was made with
                 cfg, preset = chamfer_cfg, DEFAULT_CHAMFER_PRESET
         if fallback is not None:

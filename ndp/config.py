@@ -109,8 +109,12 @@ class NDPConfig:
     better without more distortion (ndp/select.py): the matches then cannot make a complete-surface pair worse."""
     select_chamfer_ratio: float = 0.5
     """The chamfer-only fit must reach at most this times the matched fit's two-way chamfer (ndp/select.py)."""
-    select_distortion_ratio: float = 1.0
-    """... and at most this times its local distortion (ndp/select.py)."""
+    select_distortion_ratio: Optional[float] = 1.0
+    """... and either reach at most this times its local distortion (ndp/select.py; None: no distortion test)
+    ..."""
+    select_agreement_ratio: Optional[float] = None
+    """... or carry at least this times the matched fit's fraction of the correspondences to within the matched
+    fit's trust radius (ndp/select.py; None: no agreement test)."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -141,8 +145,8 @@ class NDPConfig:
         if self.min_trusted_landmarks < 0:
             bad("min_trusted_landmarks", f"must be >= 0, got {self.min_trusted_landmarks}")
         for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor", "select_chamfer_ratio",
-                     "select_distortion_ratio"):
-            if getattr(self, name) < 0:
+                     "select_distortion_ratio", "select_agreement_ratio"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
             bad("trunc_cd", f"must be > 0 or null, got {self.trunc_cd}")
@@ -199,6 +203,7 @@ PRESETS: dict[str, dict] = {
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
+        "select_agreement_ratio": 0.9,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

@@ -9,12 +9,19 @@ measured on the warped source and the target, no ground truth:
 - **data**: the two-way chamfer distance, the mean over both directions of the nearest-neighbour distance
   between the warped source and the target (``samples`` seeded points of each);
 - **distortion**: the mean relative change of the lengths of the source's k-nearest-neighbour edges,
-  mean |‖w_i − w_j‖ − ‖p_i − p_j‖| / ‖p_i − p_j‖ (0 for any rigid motion, |s − 1| for a scaling by s).
+  mean |‖w_i − w_j‖ − ‖p_i − p_j‖| / ‖p_i − p_j‖ (0 for any rigid motion, |s − 1| for a scaling by s);
+- **agreement** (when the fit was given correspondences): the fraction of them the fit carries to within
+  ``radius`` of their targets, ‖w(x_i) − y_i‖ < radius, with the matched fit's trust radius for both fits. A
+  chamfer-only fit that squeezes one partial view into another also carries the correct matches away; one that
+  is right keeps the matched fit's inliers.
 
-The chamfer-only fit replaces the matched one when it explains the data clearly better *and* is no more
-distorted: ``chamfer_c ≤ chamfer_ratio · chamfer_m`` and ``distortion_c ≤ distortion_ratio · distortion_m``.
-A chamfer fit that squeezes a partial view into another is usually more distorted than the matched fit; one of two
-complete scans is not. The ratios (0.5 and 1.0) were chosen on validation pairs only (docs/PRUNING.md).
+The chamfer-only fit replaces the matched one when it explains the data clearly better, ``chamfer_c ≤
+chamfer_ratio · chamfer_m``, *and* either is no more distorted, ``distortion_c ≤ distortion_ratio ·
+distortion_m``, or keeps the matched fit's inliers, ``agreement_c ≥ agreement_ratio · agreement_m``. A chamfer
+fit that squeezes a partial view into another is usually more distorted than the matched fit and carries the
+correct matches away; one of two complete scans is neither, and where the matches are consistently wrong (a
+region matched to another part) the chamfer fit disagrees with them but is the less distorted one. The ratios were
+chosen on validation pairs only (docs/PRUNING.md).
 """
 
 from __future__ import annotations
@@ -51,10 +58,14 @@ def _subset(count: int, samples: int, gen: torch.Generator) -> torch.Tensor:
 
 @torch.no_grad()
 def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tensor], torch.Tensor], *,
-                samples: int = 3000, k: int = 8, seed: int = 0) -> dict:
-    """``{"chamfer", "distortion"}`` of the deformation ``warp`` (module docstring), on seeded subsets.
+                samples: int = 3000, k: int = 8, seed: int = 0, landmarks: tuple | None = None,
+                radius: float | None = None) -> dict:
+    """``{"chamfer", "distortion", "points", "agreement", "landmarks"}`` of the deformation ``warp`` (module
+    docstring), on seeded subsets.
 
     src: (N, 3) source points; tgt: (M, 3) target points; warp: maps (P, 3) source points to (P, 3).
+    landmarks: (src_l, tgt_l) (K, 3) correspondences and radius (same units) for ``agreement``; without them (or
+    with K = 0) ``agreement`` is None.
     The same seed gives the same subsets, so two fits of one pair are measured on the same points.
     """
     gen = torch.Generator().manual_seed(int(seed))
@@ -69,10 +80,29 @@ def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tens
         before = (p[nbr] - p[:, None]).norm(dim=2)
         after = (w[nbr] - w[:, None]).norm(dim=2)
         distortion = ((after - before).abs() / before.clamp_min(1e-12)).mean()
-    return {"chamfer": float(chamfer), "distortion": float(distortion), "points": int(p.shape[0])}
+    agreement, count = None, 0
+    if landmarks is not None and radius is not None and landmarks[0].shape[0] > 0:
+        src_l, tgt_l = landmarks
+        count = int(src_l.shape[0])
+        residual = (warp(src_l.to(p.dtype)).to(p.dtype) - tgt_l.to(p.dtype)).norm(dim=1)
+        agreement = float((residual < float(radius)).to(p.dtype).mean())
+    return {"chamfer": float(chamfer), "distortion": float(distortion), "points": int(p.shape[0]),
+            "agreement": agreement, "landmarks": count}
 
 
-def prefer_chamfer(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float) -> bool:
-    """True when the chamfer-only fit's signals beat the matched fit's by the rule of the module docstring."""
-    return (chamfer["chamfer"] <= chamfer_ratio * matched["chamfer"]
-            and chamfer["distortion"] <= distortion_ratio * matched["distortion"])
+def prefer_chamfer(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float | None,
+                   agreement_ratio: float | None = None) -> bool:
+    """True when the chamfer-only fit's signals beat the matched fit's by the rule of the module docstring:
+    clearly better data, and either no more distortion or the matched fit's inliers kept.
+
+    A ratio of None drops its test (with both dropped, the data test alone decides); the agreement test is also
+    dropped when either fit's agreement is None (no correspondences).
+    """
+    if not chamfer["chamfer"] <= chamfer_ratio * matched["chamfer"]:
+        return False
+    tests = []
+    if distortion_ratio is not None:
+        tests.append(chamfer["distortion"] <= distortion_ratio * matched["distortion"])
+    if agreement_ratio is not None and matched.get("agreement") is not None and chamfer.get("agreement") is not None:
+        tests.append(chamfer["agreement"] >= agreement_ratio * matched["agreement"])
+    return any(tests) if tests else True

@@ -42,6 +42,7 @@
 #   select_against_chamfer: false
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0
+#   select_agreement_ratio: null
 #   use_confidence: true  *
 #   min_landmarks: 3
 backend:

@@ -42,6 +42,7 @@
 #   select_against_chamfer: true  *
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0
+#   select_agreement_ratio: 0.9  *
 #   use_confidence: true  *
 #   min_landmarks: 3
 backend:

@@ -64,6 +64,24 @@ def test_closed_forms_rigid_and_scaling():
         assert scaled["chamfer"] < 1e-12 and scaled["distortion"] == pytest.approx(abs(s - 1), rel=1e-9)
 
 
+def test_agreement_matches_a_slow_twin():
+    src, tgt = _cloud(80, 7), _cloud(70, 8)
+    src_l, tgt_l = _cloud(40, 9), _cloud(40, 10)
+
+    def warp(p):
+        return p + 0.2 * torch.cos(2 * p)
+
+    for radius in (0.3, 0.6, 1.0):
+        got = fit_signals(src, tgt, warp, landmarks=(src_l, tgt_l), radius=radius)
+        inside = sum(float((warp(src_l[i:i + 1])[0] - tgt_l[i]).norm()) < radius for i in range(40))
+        assert got["agreement"] == pytest.approx(inside / 40, rel=1e-12) and got["landmarks"] == 40
+    exact = fit_signals(src, tgt, warp, landmarks=(src_l, warp(src_l)), radius=1e-9)
+    assert exact["agreement"] == 1.0
+    for landmarks, radius in ((None, 0.5), ((src_l, tgt_l), None), ((src_l[:0], tgt_l[:0]), 0.5)):
+        none = fit_signals(src, tgt, warp, landmarks=landmarks, radius=radius)
+        assert none["agreement"] is None and none["landmarks"] == 0
+
+
 def test_signals_use_seeded_subsets():
     src, tgt = _cloud(5000, 5), _cloud(4000, 6)
 
@@ -85,6 +103,22 @@ def test_rule(chamfer, distortion, expected):
     matched = {"chamfer": chamfer[1], "distortion": distortion[1]}
     other = {"chamfer": chamfer[0], "distortion": distortion[0]}
     assert prefer_chamfer(matched, other, 0.75, 2.0) is expected
+
+
+@pytest.mark.parametrize("chamfer, distortion, agreement, ratios, expected", [
+    (0.4, 3.0, (0.5, 0.6), (0.5, 1.0, 0.8), True),     # more distorted, but keeps 83 % of the matched fit's inliers
+    (0.4, 3.0, (0.4, 0.6), (0.5, 1.0, 0.8), False),    # more distorted and carries the matches away
+    (0.4, 0.9, (0.0, 0.6), (0.5, 1.0, 0.8), True),     # carries them away but is less distorted (wrong matches)
+    (0.6, 0.5, (0.6, 0.6), (0.5, 1.0, 0.8), False),    # the data test is always required
+    (0.4, 3.0, (0.6, 0.6), (0.5, 1.0, None), False),   # agreement test off: distortion alone
+    (0.4, 3.0, (None, None), (0.5, 1.0, 0.8), False),  # no correspondences measured: distortion alone
+    (0.4, 3.0, (0.4, 0.6), (0.5, None, 0.6), True),    # distortion test off: agreement alone
+    (0.4, 3.0, (0.4, 0.6), (0.5, None, None), True),   # both off: the data test alone
+])
+def test_rule_with_agreement(chamfer, distortion, agreement, ratios, expected):
+    matched = {"chamfer": 1.0, "distortion": 1.0, "agreement": agreement[1]}
+    other = {"chamfer": chamfer, "distortion": distortion, "agreement": agreement[0]}
+    assert prefer_chamfer(matched, other, *ratios) is expected
 
 
 def _complete_pair(n: int = 400) -> PointCloudPair:

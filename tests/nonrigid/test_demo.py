@@ -50,7 +50,7 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     assert selection["matched_fit"]["landmarks_trusted"] >= preset("robust").min_trusted_landmarks
     signals = selection["signals"]
     chose_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], selection["chamfer_ratio"],
-                                   selection["distortion_ratio"])
+                                   selection["distortion_ratio"], selection["agreement_ratio"])
     assert selection["chosen"] == ("chamfer" if chose_chamfer else "matched")
     if chose_chamfer:
         assert backend["fallback"].startswith("chamfer: the chamfer-only fit explains the surfaces better")
