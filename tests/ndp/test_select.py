@@ -157,6 +157,12 @@ def test_backend_keeps_exact_matches_and_can_be_switched_off():
     corr = Correspondences(idx, idx.clone(), pair.src[idx], pair.src[idx] + torch.tensor([0.02, 0.0, 0.01]),
                            torch.ones(len(idx)))
     fitted = NDPBackend({"max_iters": 40, "levels": 5}, device="cpu", seed=0).fit(pair, corr)
-    assert fitted.diagnostics["selection"]["chosen"] == "matched" and fitted.diagnostics["fallback"] is None
+    sel = fitted.diagnostics["selection"]
+    assert sel["chosen"] == "matched" and fitted.diagnostics["fallback"] is None
+    # agreement: every match measured, within the matched fit's own trust radius, for both fits
+    assert sel["agreement_radius"] == sel["matched_fit"]["trust_radius"] and sel["agreement_ratio"] == 0.9
+    trusted = sel["matched_fit"]["landmarks_trusted"] / sel["matched_fit"]["landmarks_given"]
+    assert sel["signals"]["matched"]["landmarks"] == sel["signals"]["chamfer"]["landmarks"] == len(idx)
+    assert sel["signals"]["matched"]["agreement"] == pytest.approx(trusted, abs=1.0 / len(idx))
     off = NDPBackend({"max_iters": 40, "levels": 5, "select_against_chamfer": False}, device="cpu", seed=0)
     assert "selection" not in off.fit(pair, corr).diagnostics
