@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .options import repeat_seeds
+from .options import kept_fit, repeat_seeds
 
 __all__ = ["bench_large", "subdivide_pair", "write_case", "measure_run", "run_command", "SUBDIVISIONS"]
 
@@ -123,7 +123,7 @@ def measure_run(cmd: list[str], out: Path) -> dict:
             "num_points": diagnostics["num_src_points"], "timings_s": timings, "stage_sum_s": stage_sum,
             "stage_sum_over_wall": stage_sum / wall, "total_over_wall": (timings.get("total") or 0.0) / wall,
             "mesh_quality": {key: quality.get(key) for key in ("flipped_faces", "folded_faces", "num_faces")},
-            "refine": {"name": refine.get("name"), "proxy": refine.get("proxy")}}
+            "refine": {"name": refine.get("name"), "proxy": refine.get("proxy")}, "fit": kept_fit(report)}
 
 
 def _case(runs: list[dict], seeds: list[int], source: Path, target: Path) -> dict:
@@ -131,6 +131,7 @@ def _case(runs: list[dict], seeds: list[int], source: Path, target: Path) -> dic
     epes = [r["EPE"] for r in runs]
     return {**middle, "wall_s": statistics.median(r["wall_s"] for r in runs),
             "EPE": statistics.median(epes) if None not in epes else None, "EPE_per_seed": dict(zip(seeds, epes)),
+            "fit_per_seed": dict(zip(seeds, (r.get("fit") for r in runs))),
             "peak_rss_mb": max(r["peak_rss_mb"] for r in runs), "seeds": seeds,
             "inputs": {"source": source.name, "target": target.name}}
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["add_bench_options", "data_folders", "repeat_seeds"]
+__all__ = ["add_bench_options", "data_folders", "kept_fit", "repeat_seeds"]
 
 
 def add_bench_options(parser: argparse.ArgumentParser) -> None:
@@ -44,3 +44,14 @@ def data_folders(options: dict) -> dict:
 def repeat_seeds(config: dict, repeats: int) -> list[int]:
     """The seeds of ``--repeats R`` for benchmarks that rerun a case per seed: ``seed .. seed + R - 1`` (at least one)."""
     return [int(config.get("seed", 0)) + r for r in range(max(1, int(repeats)))]
+
+
+def kept_fit(report: dict):
+    """Which NDP fit a ``report.json`` kept: "matched" or "chamfer" (the back-end's choice against chamfer-only),
+    "fallback" (too few trusted matches: chamfer-only without a choice), or None (no correspondences, another
+    back-end)."""
+    backend = (report.get("diagnostics") or {}).get("backend") or {}
+    selection = backend.get("selection")
+    if selection is not None:
+        return selection.get("chosen")
+    return "fallback" if backend.get("fallback") else None

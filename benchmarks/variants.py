@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from .options import repeat_seeds
+from .options import kept_fit, repeat_seeds
 
 __all__ = ["VARIANTS", "bench_variants", "write_variant"]
 
@@ -90,10 +90,11 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
             rigid = report["diagnostics"].get("rigid_init", {})
             runs.append({"EPE": report["metrics"]["EPE"], "AccR": report["metrics"]["AccR"], "seconds": seconds,
                          "units": report["diagnostics"].get("normalize", {}).get("units"),
-                         "rigid_init": rigid.get("chosen"), "rigid_angle_deg": rigid.get("angle_deg")})
+                         "rigid_init": rigid.get("chosen"), "rigid_angle_deg": rigid.get("angle_deg"),
+                         "fit": kept_fit(report)})
             if not quiet:
                 print(f"variants: {label}, seed {seed}: EPE {runs[-1]['EPE'] * 1000:.1f} mm ({seconds:.0f} s, units "
-                      f"{runs[-1]['units']}, rigid init {runs[-1]['rigid_init']})", flush=True)
+                      f"{runs[-1]['units']}, rigid init {runs[-1]['rigid_init']}, fit {runs[-1]['fit']})", flush=True)
         failed = [r for r in runs if "error" in r]
         if failed:
             rows[label] = failed[0]
@@ -102,7 +103,8 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
                        "AccR": statistics.median(r["AccR"] for r in runs),
                        "seconds": statistics.median(r["seconds"] for r in runs),
                        "EPE_per_seed": dict(zip(seeds, (r["EPE"] for r in runs))),
-                       "rigid_init_per_seed": dict(zip(seeds, (r["rigid_init"] for r in runs)))}
+                       "rigid_init_per_seed": dict(zip(seeds, (r["rigid_init"] for r in runs))),
+                       "fit_per_seed": dict(zip(seeds, (r["fit"] for r in runs)))}
     base = rows.get("metres", {}).get("EPE")
     checks = []
     for label, factor, axis, _ in VARIANTS[1:]:

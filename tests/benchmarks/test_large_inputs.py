@@ -39,3 +39,4 @@ def test_measure_run_reads_wall_rss_and_report(tmp_path):
     faces = len(trimesh.load(a, process=False).faces)
     assert row["mesh_quality"]["num_faces"] == faces and row["mesh_quality"]["flipped_faces"] >= 0
     assert row["refine"]["name"] == "arap" and row["refine"]["proxy"] is None  # a small mesh is refined whole
+    assert row["fit"] is None  # no correspondences: no choice between fits

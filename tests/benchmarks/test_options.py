@@ -21,3 +21,13 @@ def test_contamination_command_line_round_trips_the_parsed_options():
     command = _command(options).split()
     assert command[0] == "nonrigid"
     assert vars(build_parser().parse_args(command[1:])) | {"func": None} == options | {"func": None}
+
+
+def test_kept_fit_reads_the_back_ends_choice():
+    from benchmarks.options import kept_fit
+
+    assert kept_fit({"diagnostics": {"backend": {"selection": {"chosen": "chamfer"}, "fallback": "chamfer: ..."}}}) == "chamfer"
+    assert kept_fit({"diagnostics": {"backend": {"selection": {"chosen": "matched"}, "fallback": None}}}) == "matched"
+    assert kept_fit({"diagnostics": {"backend": {"fallback": "chamfer: 3 usable correspondence(s) < 8"}}}) == "fallback"
+    assert kept_fit({"diagnostics": {"backend": {"fallback": None}}}) is None
+    assert kept_fit({}) is None
