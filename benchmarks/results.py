@@ -489,12 +489,15 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
 
 
 def _defaults_digest() -> str:
-    """Changes whenever a code default that decides a pipeline row changes (NDP presets, pruner settings)."""
-    from ndp.config import PRESETS
+    """Changes whenever a code default that decides a pipeline row changes (the NDP config's defaults and its
+    presets, pruner settings, pipeline defaults). The NDP defaults were missing until 2026-12-23: a change of a
+    dataclass default alone (the choice's ratios) kept the cached rows of the old one."""
+    from ndp.config import PRESETS, NDPConfig
     from nonrigid.pipeline import DEFAULT_CONFIG
     from nonrigid.pruners import ConsistencyConfig
 
-    text = json.dumps({"presets": PRESETS, "pruner": dataclasses.asdict(ConsistencyConfig()),
+    text = json.dumps({"presets": PRESETS, "ndp": NDPConfig().to_dict(),
+                       "pruner": dataclasses.asdict(ConsistencyConfig()),
                        "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

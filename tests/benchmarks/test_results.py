@@ -411,3 +411,16 @@ def test_reference_residuals_match_their_closed_form():
     identity = reference_residuals(_Shift([0.0, 0.0, 0.0]), corr)
     expected = (tgt - src).norm(dim=1).median().item()  # torch's median of an odd count is the middle value
     assert identity["reference_median"] == pytest.approx(expected, abs=1e-6) and identity["reference_within"] == 0.0
+
+
+def test_defaults_digest_follows_the_ndp_config_defaults(monkeypatch):
+    """A cached results-page or contamination row is keyed by this digest: a changed NDPConfig default (not only a
+    preset) must re-key it."""
+    import ndp.config
+    from benchmarks.results import _defaults_digest
+
+    before = _defaults_digest()
+    assert _defaults_digest() == before
+    original = ndp.config.NDPConfig.to_dict
+    monkeypatch.setattr(ndp.config.NDPConfig, "to_dict", lambda self: {**original(self), "select_chamfer_ratio": 0.75})
+    assert _defaults_digest() != before
