@@ -177,7 +177,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     import tempfile
     import warnings
 
-    from ndp.select import fit_signals
+    from ndp.select import fit_signals, used_landmarks
     from nonrigid.io import load_4dmatch_npz
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
@@ -198,20 +198,18 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                 warnings.simplefilter("ignore")
                 corr = matcher.matcher.match(pair)
             row = {"kind": kind, "pair": name, "matches": len(corr)}
-            # agreement is measured on the correspondences the back-end fits (the pruner's, positive confidence)
-            # within the matched fit's trust radius, as NDPBackend does
-            torch.manual_seed(seed)
-            with torch.no_grad():
-                pruned = fits["matched"].pruner.prune(pair, corr)
-            keep = pruned.confidence > 0
-            landmarks = (pruned.src_points[keep].float(), pruned.tgt_points[keep].float())
-            radius = None
-            for label, pipeline in fits.items():
+            landmarks = radius = None
+            for label, pipeline in fits.items():  # "matched" first: both fits' agreement is measured on its matches
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
                     result = pipeline.register(pair, corr if label == "matched" else None, seed=seed)
                 if label == "matched":
-                    radius = result.diagnostics.get("backend", {}).get("trust_radius")
+                    # as NDPBackend does: the correspondences the fit used (the pruner's), its trust radius
+                    backend = result.diagnostics.get("backend", {})
+                    kept = result.correspondences
+                    landmarks = used_landmarks(kept.src_points.float(), kept.tgt_points.float(), kept.confidence,
+                                               backend["config"]["use_confidence"])
+                    radius = backend.get("trust_radius")
                 signals = fit_signals(pair.src.float(), pair.tgt.float(), result.deformation.warp, seed=seed,
                                       landmarks=landmarks, radius=radius)
                 row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,

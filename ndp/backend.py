@@ -93,24 +93,22 @@ class NDPBackend:
                                 chamfer_cfg: NDPConfig):
         """Fit chamfer-only (``chamfer_cfg``) too and keep whichever fit ndp/select.py prefers: (optimiser result,
         diagnostics)."""
-        from .select import fit_signals, prefer_chamfer
+        from .select import fit_signals, prefer_chamfer, rule_tests, used_landmarks
 
         chamfer = NDPOptimizer(chamfer_cfg).fit(src, tgt)
-        # agreement: the correspondences the matched fit used (positive weight), within its trust radius
-        keep = weights > 0 if cfg.use_confidence else torch.ones_like(weights, dtype=torch.bool)
+        # agreement: the correspondences the matched fit used, within its trust radius
         radius = matched.diagnostics.get("trust_radius")
-        landmarks = (src_l[keep], tgt_l[keep])
+        landmarks = used_landmarks(src_l, tgt_l, weights, cfg.use_confidence)
         signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed, landmarks=landmarks,
                                      radius=radius)
                    for name, result in (("matched", matched), ("chamfer", chamfer))}
-        use_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], cfg.select_chamfer_ratio,
-                                     cfg.select_distortion_ratio, cfg.select_agreement_ratio)
+        ratios = (cfg.select_chamfer_ratio, cfg.select_distortion_ratio, cfg.select_agreement_ratio)
         m, c = signals["matched"], signals["chamfer"]
+        use_chamfer = prefer_chamfer(m, c, *ratios)
         reason = None
         if use_chamfer:
-            undistorted = (cfg.select_distortion_ratio is not None
-                           and c["distortion"] <= cfg.select_distortion_ratio * m["distortion"])
-            why = (f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})" if undistorted
+            why = (f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})"
+                   if rule_tests(m, c, *ratios)["distortion"]
                    else f"and keeps the matched fit's inliers ({c['agreement']:.0%} of the matches within "
                         f"{radius:.3g} m, against {m['agreement']:.0%})" if c.get("agreement") is not None
                    else "")

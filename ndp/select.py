@@ -33,7 +33,7 @@ import torch
 from nonrigid.metrics import chamfer_l1
 from nonrigid.ops.knn import knn
 
-__all__ = ["fit_signals", "prefer_chamfer", "knn_indices"]
+__all__ = ["fit_signals", "prefer_chamfer", "rule_tests", "used_landmarks", "knn_indices"]
 
 
 def knn_indices(points: torch.Tensor, k: int, chunk: int = 4096) -> torch.Tensor:
@@ -90,19 +90,31 @@ def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tens
             "agreement": agreement, "landmarks": count}
 
 
+def used_landmarks(src_l: torch.Tensor, tgt_l: torch.Tensor, weights: torch.Tensor, use_confidence: bool) -> tuple:
+    """The correspondences a fit was fitted to, for ``agreement``: those of positive weight when the fit weights
+    them by confidence, all of them otherwise. (src_l, tgt_l) (K, 3), weights (K,) -> ((K', 3), (K', 3))."""
+    keep = weights > 0 if use_confidence else torch.ones_like(weights, dtype=torch.bool)
+    return src_l[keep], tgt_l[keep]
+
+
+def rule_tests(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float | None,
+               agreement_ratio: float | None = None) -> dict:
+    """The tests of the rule (module docstring), each True / False, or None where it is dropped: a ratio of None
+    drops its test; the agreement test is also dropped when either fit's agreement is None (no correspondences)."""
+    tests = {"chamfer": chamfer["chamfer"] <= chamfer_ratio * matched["chamfer"], "distortion": None,
+             "agreement": None}
+    if distortion_ratio is not None:
+        tests["distortion"] = chamfer["distortion"] <= distortion_ratio * matched["distortion"]
+    if agreement_ratio is not None and matched.get("agreement") is not None and chamfer.get("agreement") is not None:
+        tests["agreement"] = chamfer["agreement"] >= agreement_ratio * matched["agreement"]
+    return tests
+
+
 def prefer_chamfer(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float | None,
                    agreement_ratio: float | None = None) -> bool:
     """True when the chamfer-only fit's signals beat the matched fit's by the rule of the module docstring:
-    clearly better data, and either no more distortion or the matched fit's inliers kept.
-
-    A ratio of None drops its test (with both dropped, the data test alone decides); the agreement test is also
-    dropped when either fit's agreement is None (no correspondences).
-    """
-    if not chamfer["chamfer"] <= chamfer_ratio * matched["chamfer"]:
-        return False
-    tests = []
-    if distortion_ratio is not None:
-        tests.append(chamfer["distortion"] <= distortion_ratio * matched["distortion"])
-    if agreement_ratio is not None and matched.get("agreement") is not None and chamfer.get("agreement") is not None:
-        tests.append(chamfer["agreement"] >= agreement_ratio * matched["agreement"])
-    return any(tests) if tests else True
+    clearly better data, and either no more distortion or the matched fit's inliers kept (:func:`rule_tests`;
+    with both of the latter dropped, the data test alone decides)."""
+    tests = rule_tests(matched, chamfer, chamfer_ratio, distortion_ratio, agreement_ratio)
+    either = [tests[name] for name in ("distortion", "agreement") if tests[name] is not None]
+    return tests["chamfer"] and (any(either) if either else True)

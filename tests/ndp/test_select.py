@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from ndp.backend import NDPBackend
-from ndp.select import fit_signals, knn_indices, prefer_chamfer
+from ndp.select import fit_signals, knn_indices, prefer_chamfer, rule_tests, used_landmarks
 from nonrigid.types import Correspondences, PointCloudPair
 
 
@@ -119,6 +119,23 @@ def test_rule_with_agreement(chamfer, distortion, agreement, ratios, expected):
     matched = {"chamfer": 1.0, "distortion": 1.0, "agreement": agreement[1]}
     other = {"chamfer": chamfer, "distortion": distortion, "agreement": agreement[0]}
     assert prefer_chamfer(matched, other, *ratios) is expected
+
+
+def test_rule_tests_name_the_test_that_passed_and_the_dropped_ones():
+    matched = {"chamfer": 1.0, "distortion": 1.0, "agreement": 0.6}
+    other = {"chamfer": 0.4, "distortion": 3.0, "agreement": 0.6}
+    assert rule_tests(matched, other, 0.5, 1.0, 0.9) == {"chamfer": True, "distortion": False, "agreement": True}
+    assert rule_tests(matched, other, 0.5, None, None) == {"chamfer": True, "distortion": None, "agreement": None}
+    assert rule_tests(matched, {**other, "agreement": None}, 0.5, 1.0, 0.9)["agreement"] is None
+
+
+def test_used_landmarks_are_the_positive_weight_ones_when_weighted():
+    src_l, tgt_l = _cloud(6, 11), _cloud(6, 12)
+    weights = torch.tensor([1.0, 0.0, 0.5, 0.0, 2.0, 0.1], dtype=torch.float64)
+    s, t = used_landmarks(src_l, tgt_l, weights, use_confidence=True)
+    assert torch.equal(s, src_l[[0, 2, 4, 5]]) and torch.equal(t, tgt_l[[0, 2, 4, 5]])
+    s, t = used_landmarks(src_l, tgt_l, weights, use_confidence=False)
+    assert torch.equal(s, src_l) and torch.equal(t, tgt_l)
 
 
 def _complete_pair(n: int = 400) -> PointCloudPair:
