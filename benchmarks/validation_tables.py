@@ -177,7 +177,8 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     import tempfile
     import warnings
 
-    from ndp.select import fit_signals, used_landmarks
+    from ndp.config import preset
+    from ndp.select import fit_signals, prefer_chamfer, used_landmarks
     from nonrigid.io import load_4dmatch_npz
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
@@ -187,6 +188,9 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     matcher = Pipeline(base)
     fits = {"matched": Pipeline({**base, "backend": {"name": "ndp", "select_against_chamfer": False}}),
             "chamfer": Pipeline({**base, "matcher": {"name": "none"}})}
+    default_backend = Pipeline(base)  # the back-end as shipped, run where the default rule keeps chamfer-only
+    robust = preset("robust")
+    ratios = (robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
     rows = []
     with tempfile.TemporaryDirectory(prefix="nonrigid-select-") as scratch:
         for kind, name, how in _select_jobs(folders, testdata, Path(scratch), every):
@@ -214,6 +218,14 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                                       landmarks=landmarks, radius=radius)
                 row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,
                               "fallback": result.diagnostics.get("backend", {}).get("fallback")}
+            if robust.select_refit and prefer_chamfer(row["matched"], row["chamfer"], *ratios):
+                # what the refit on the matches chamfer-only agrees with gives (ndp/backend.py), where it runs
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    result = default_backend.register(pair, corr, seed=seed)
+                selection = result.diagnostics.get("backend", {}).get("selection") or {}
+                row["default"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
+                                  "chosen": selection.get("chosen"), "refit": selection.get("refit")}
             rows.append(row)
             log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
                 f"{row['matched']['distortion']:.3f}, agreement {row['matched']['agreement']}), chamfer-only "
@@ -252,6 +264,12 @@ def select_rules(rows: list) -> dict:
             "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
         }
+    refits = [r["default"] if "default" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
+    if any("default" in r for r in rows):  # the default back-end, refit included, where the rule kept chamfer-only
+        rules[rule_label(*default)]["with_refit"] = {
+            "EPE": float(np.mean([f["EPE"] for f in refits])), "AccR": float(np.mean([f["AccR"] for f in refits])),
+            "refits_kept": sum(r["default"].get("chosen") == "refit" for r in rows if "default" in r),
+            "refits_tried": sum("default" in r for r in rows)}
     means = {label: {"EPE": float(np.mean([r[label]["EPE"] for r in rows])),
                      "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in ("matched", "chamfer")}
     means["oracle"] = {"EPE": float(np.mean([min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r in rows]))}
@@ -269,6 +287,9 @@ def markdown(kind: str, table: dict) -> str:
 
         for row, chosen in zip(table["pairs"], default["chosen"]):
             m, c = row["matched"], row["chamfer"]
+            if "default" in row:  # the refit's outcome where it ran
+                d = row["default"]
+                chosen = f"{d['chosen']} ({d['EPE'] * 1000:.1f} mm)" if d["chosen"] == "refit" else d["chosen"]
             lines.append(f"| {row['kind']}: {row['pair']} | {row['matches']} | {m['EPE'] * 1000:.1f} mm | "
                          f"{m['distortion']:.3f} | {m['chamfer'] * 1000:.1f} mm | {agreement(m)} | "
                          f"{c['EPE'] * 1000:.1f} mm | {c['distortion']:.3f} | {c['chamfer'] * 1000:.1f} mm | "
@@ -279,6 +300,10 @@ def markdown(kind: str, table: dict) -> str:
         for label, rule in table["rules"].items():
             name = f"**{label} (default)**" if rule["default"] else label
             lines.append(f"| {name} | {rule['EPE'] * 1000:.1f} mm | {rule['AccR']:.1f} % | {rule['best_of_two']} of {n} |")
+            if "with_refit" in rule:
+                r = rule["with_refit"]
+                lines.append(f"| **{label} + refit on the agreeing matches (the back-end)** | {r['EPE'] * 1000:.1f} mm"
+                             f" | {r['AccR']:.1f} % | refit kept on {r['refits_kept']} of {r['refits_tried']} |")
         for label, mean in table["means"].items():
             lines.append(f"| always {label} | {mean['EPE'] * 1000:.1f} mm | "
                          f"{mean.get('AccR', float('nan')):.1f} % | |")

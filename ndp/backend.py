@@ -119,9 +119,65 @@ class NDPBackend:
                      "agreement_ratio": cfg.select_agreement_ratio, "agreement_radius": radius,
                      "matched_fit": {k: matched.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted",
                                                                               "trust_radius", "robust_scale")}}
-        if use_chamfer:
-            warnings.warn(f"NDP: {reason}; the correspondences are not used", RuntimeWarning, stacklevel=3)
-        return (chamfer if use_chamfer else matched), selection
+        if not use_chamfer:
+            return matched, selection
+        if cfg.select_refit:
+            refit, selection["refit"] = self._refit_on_agreement(src, tgt, landmarks, weights, chamfer, cfg, radius)
+            if refit is not None:
+                selection["chosen"] = "refit"
+                return refit, selection
+        warnings.warn(f"NDP: {reason}; the correspondences are not used", RuntimeWarning, stacklevel=3)
+        return chamfer, selection
+
+    def _refit_on_agreement(self, src: torch.Tensor, tgt: torch.Tensor, landmarks: tuple, weights: torch.Tensor,
+                            chamfer, cfg: NDPConfig, radius: float):
+        """The kept chamfer-only fit, sharpened by the fitted correspondences ``landmarks`` it carries to within
+        ``radius``, if they are precise enough to: refit (``cfg``) with every other one of them and check the rest.
+        Returns (the refit's optimiser result, or None to keep chamfer-only; diagnostics).
+
+        Matches that agree with a right chamfer fit only to within their own noise (learned node matches are
+        centimetres off) pull it away; exact ones sharpen it. Which it is shows on the held-out half: the refit
+        must carry them to their targets clearly better than chamfer-only does, median residual <=
+        ``select_refit_ratio`` x chamfer-only's. The refit is also dropped when the rule (ndp/select.py) prefers
+        chamfer-only over it."""
+        from .select import agreeing, fit_signals, prefer_chamfer
+
+        src_l, tgt_l = landmarks
+        ok = torch.nonzero(agreeing(chamfer.deformation.warp, src_l, tgt_l, radius)).flatten()
+        used = weights[weights > 0] if cfg.use_confidence else weights
+        need = max(cfg.min_trusted_landmarks, 2 * cfg.min_landmarks)
+        info = {"agreeing": int(ok.numel()), "of": int(src_l.shape[0]), "radius": radius, "kept": False}
+        if ok.numel() < need:
+            info["reason"] = (f"{info['agreeing']} of {info['of']} correspondences agree with the chamfer-only fit "
+                              f"(< {need})")
+            return None, info
+        fit_idx, check_idx = ok[0::2], ok[1::2]
+        refit = NDPOptimizer(cfg).fit(src, tgt, src_l[fit_idx], tgt_l[fit_idx], used[fit_idx])
+        with torch.no_grad():
+            held = {name: float((result.deformation.warp(src_l[check_idx]).to(tgt_l.dtype) - tgt_l[check_idx])
+                                .norm(dim=1).median()) for name, result in (("refit", refit), ("chamfer", chamfer))}
+        ratio = held["refit"] / max(held["chamfer"], 1e-12)
+        info.update(fitted=int(fit_idx.numel()), held_out=int(check_idx.numel()), held_out_median=held,
+                    held_out_ratio=ratio, required_ratio=cfg.select_refit_ratio,
+                    landmarks_trusted=refit.diagnostics.get("landmarks_trusted"))
+        signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed, landmarks=landmarks,
+                                     radius=radius) for name, result in (("refit", refit), ("chamfer", chamfer))}
+        info["signals"] = signals["refit"]
+        info["rule_prefers_chamfer"] = prefer_chamfer(signals["refit"], signals["chamfer"], cfg.select_chamfer_ratio,
+                                                      cfg.select_distortion_ratio, cfg.select_agreement_ratio)
+        if ratio > cfg.select_refit_ratio:
+            info["reason"] = (f"the refit carries the held-out agreeing matches no closer than chamfer-only does "
+                              f"(median {held['refit']:.3g} against {held['chamfer']:.3g} m, ratio {ratio:.2f} > "
+                              f"{cfg.select_refit_ratio:g})")
+            return None, info
+        if info["rule_prefers_chamfer"]:
+            info["reason"] = "the rule prefers chamfer-only over the refit too"
+            return None, info
+        info["kept"] = True
+        info["reason"] = (f"refit with {info['fitted']} of the {info['agreeing']} of {info['of']} correspondences the "
+                          f"chamfer-only fit carries to within {radius:.3g} m (held-out median residual "
+                          f"{held['refit']:.3g} against {held['chamfer']:.3g} m)")
+        return refit, info
 
     def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
         """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
@@ -179,6 +235,8 @@ class NDPBackend:
             diagnostics["selection"] = selection
             if selection["chosen"] == "chamfer":
                 diagnostics["fallback"] = selection["reason"]
+            elif selection["chosen"] == "refit":
+                diagnostics["refit"] = selection["refit"]["reason"]
         if fallback is not None:
             diagnostics["fallback"] = fallback
             if rejected is not None:

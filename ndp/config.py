@@ -115,6 +115,13 @@ class NDPConfig:
     select_agreement_ratio: Optional[float] = None
     """... or carry at least this times the matched fit's fraction of the correspondences to within the matched
     fit's trust radius (ndp/select.py; None: no agreement test)."""
+    select_refit: bool = False
+    """When the chamfer-only fit is kept (select_against_chamfer), refit with the correspondences it agrees with
+    (within the agreement radius; at least min_trusted_landmarks of them) and keep the refit unless the rule still
+    prefers chamfer-only over it (ndp/select.py): matches a right chamfer fit confirms then sharpen it."""
+    select_refit_ratio: float = 0.5
+    """The refit (select_refit) is fitted to every other agreeing match and kept only when it carries the others to
+    within this times chamfer-only's median residual on them (ndp/backend.py)."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -145,7 +152,7 @@ class NDPConfig:
         if self.min_trusted_landmarks < 0:
             bad("min_trusted_landmarks", f"must be >= 0, got {self.min_trusted_landmarks}")
         for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor", "select_chamfer_ratio",
-                     "select_distortion_ratio", "select_agreement_ratio"):
+                     "select_distortion_ratio", "select_agreement_ratio", "select_refit_ratio"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
@@ -203,7 +210,7 @@ PRESETS: dict[str, dict] = {
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
-        "select_agreement_ratio": 0.9,
+        "select_agreement_ratio": 0.9, "select_refit": True,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of
@@ -219,7 +226,8 @@ _NOTES = {
     "lndp": "LNDP (config/LNDP.yaml): landmark loss only, 10 levels; stop_loss 1e-6, not 1e-4 (docs/NDP.md)",
     "reference_consecutive": "the reference with consecutive-stall patience: the default without correspondences",
     "mixed": "landmarks (Geman-McClure, confidence-weighted) + 0.1 x truncated chamfer (docs/NDP.md)",
-    "robust": "mixed with an annealed robust scale and a chamfer-only refit: the default with correspondences "
+    "robust": "mixed with an annealed robust scale, checked against a chamfer-only fit (refit with the matches it "
+              "agrees with where they are precise): the default with correspondences "
               "(docs/PRUNING.md)",
     "chamfer_landmarks": "chamfer NDP plus user landmarks as an l2 term (chamfer weight 0.1): the default when the "
                          "only correspondences are the user's landmarks (docs/REFINE.md)",

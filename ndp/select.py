@@ -33,7 +33,7 @@ import torch
 from nonrigid.metrics import chamfer_l1
 from nonrigid.ops.knn import knn
 
-__all__ = ["fit_signals", "prefer_chamfer", "rule_tests", "used_landmarks", "knn_indices"]
+__all__ = ["fit_signals", "prefer_chamfer", "rule_tests", "used_landmarks", "agreeing", "knn_indices"]
 
 
 def knn_indices(points: torch.Tensor, k: int, chunk: int = 4096) -> torch.Tensor:
@@ -84,10 +84,18 @@ def fit_signals(src: torch.Tensor, tgt: torch.Tensor, warp: Callable[[torch.Tens
     if landmarks is not None and radius is not None and landmarks[0].shape[0] > 0:
         src_l, tgt_l = landmarks
         count = int(src_l.shape[0])
-        residual = (warp(src_l.to(p.dtype)).to(p.dtype) - tgt_l.to(p.dtype)).norm(dim=1)
-        agreement = float((residual < float(radius)).to(p.dtype).mean())
+        agreement = float(agreeing(warp, src_l.to(p.dtype), tgt_l.to(p.dtype), radius).to(p.dtype).mean())
     return {"chamfer": float(chamfer), "distortion": float(distortion), "points": int(p.shape[0]),
             "agreement": agreement, "landmarks": count}
+
+
+@torch.no_grad()
+def agreeing(warp: Callable[[torch.Tensor], torch.Tensor], src_l: torch.Tensor, tgt_l: torch.Tensor,
+             radius: float) -> torch.Tensor:
+    """(K,) bool: the correspondences ``warp`` carries to within ``radius`` of their targets, ‖w(x_i) − y_i‖ <
+    radius. src_l, tgt_l: (K, 3)."""
+    residual = (warp(src_l).to(src_l.dtype) - tgt_l.to(src_l.dtype)).norm(dim=1)
+    return residual < float(radius)
 
 
 def used_landmarks(src_l: torch.Tensor, tgt_l: torch.Tensor, weights: torch.Tensor, use_confidence: bool) -> tuple:

@@ -43,6 +43,8 @@
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0
 #   select_agreement_ratio: null
+#   select_refit: false
+#   select_refit_ratio: 0.5
 #   use_confidence: false
 #   min_landmarks: 3
 backend:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from ndp.backend import NDPBackend
-from ndp.select import fit_signals, knn_indices, prefer_chamfer, rule_tests, used_landmarks
+from ndp.select import agreeing, fit_signals, knn_indices, prefer_chamfer, rule_tests, used_landmarks
 from nonrigid.types import Correspondences, PointCloudPair
 
 
@@ -157,7 +157,7 @@ def test_backend_drops_consistently_wrong_matches_on_complete_surfaces():
     corr = Correspondences(idx, idx.clone(), src_l, folded, torch.ones(len(idx)))
     options = {"max_iters": 40, "levels": 5}
     with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
-        fitted = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+        fitted = NDPBackend({**options, "select_refit": False}, device="cpu", seed=0).fit(pair, corr)
     diag = fitted.diagnostics
     sel = diag["selection"]
     assert sel["chosen"] == "chamfer" and diag["fallback"].startswith("chamfer: the chamfer-only fit")
@@ -166,6 +166,13 @@ def test_backend_drops_consistently_wrong_matches_on_complete_surfaces():
     chamfer_only = NDPBackend({**options, "select_against_chamfer": False}, device="cpu", seed=0).fit(pair, None)
     with torch.no_grad():
         assert torch.equal(fitted.warp(pair.src), chamfer_only.warp(pair.src))
+    # the refit on the few folded matches near the fold that chamfer-only carries within the radius loses to it
+    with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
+        refitted = NDPBackend({**options, "select_refit": True}, device="cpu", seed=0).fit(pair, corr)
+    assert refitted.diagnostics["selection"]["chosen"] == "chamfer"
+    assert not refitted.diagnostics["selection"]["refit"]["kept"]
+    with torch.no_grad():
+        assert torch.equal(refitted.warp(pair.src), chamfer_only.warp(pair.src))
 
 
 def test_backend_keeps_exact_matches_and_can_be_switched_off():
@@ -183,3 +190,87 @@ def test_backend_keeps_exact_matches_and_can_be_switched_off():
     assert sel["signals"]["matched"]["agreement"] == pytest.approx(trusted, abs=1.0 / len(idx))
     off = NDPBackend({"max_iters": 40, "levels": 5, "select_against_chamfer": False}, device="cpu", seed=0)
     assert "selection" not in off.fit(pair, corr).diagnostics
+
+
+def test_agreeing_matches_a_slow_twin():
+    src_l, tgt_l = _cloud(50, 11), _cloud(50, 12)
+
+    def warp(p):
+        return 0.5 * p + 0.3
+
+    for radius in (0.2, 0.5):
+        got = agreeing(warp, src_l, tgt_l, radius)
+        twin = [float((0.5 * src_l[i] + 0.3 - tgt_l[i]).norm()) < radius for i in range(50)]
+        assert got.tolist() == twin
+
+
+def _shifted_region(pair: PointCloudPair, step: int, fraction: float, noise: float = 0.0) -> Correspondences:
+    """Matches of every ``step``-th source point (the pair's motion is the shift of _complete_pair), exact up to
+    Gaussian ``noise`` (m per axis), the ``fraction`` of them with the smallest x all moved by 0.15 along x:
+    consistent with each other, and wrong (the contamination benchmark's structured error)."""
+    idx = torch.arange(0, pair.src.shape[0], step)
+    src_l = pair.src[idx]
+    tgt_l = src_l + torch.tensor([0.02, 0.0, 0.01])
+    tgt_l = tgt_l + noise * torch.randn(tgt_l.shape, generator=torch.Generator().manual_seed(3))
+    wrong = src_l[:, 0].argsort()[:int(round(fraction * len(idx)))]
+    tgt_l[wrong] += torch.tensor([0.15, 0.0, 0.0])
+    return Correspondences(idx, idx.clone(), src_l, tgt_l, torch.ones(len(idx)))
+
+
+def test_refit_on_the_matches_chamfer_only_agrees_with():
+    """75 % of the matches consistently wrong on two complete copies of a surface: the rule keeps chamfer-only, and
+    with select_refit the back-end refits with every other match of those that fit carries to within the agreement
+    radius (here the right ones) and checks the rest; the refit is closer to the true motion than chamfer-only."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.75)
+    options = {"max_iters": 40, "levels": 5}
+    chamfer_only = NDPBackend({**options, "select_against_chamfer": False}, device="cpu", seed=0).fit(pair, None)
+    with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
+        plain = NDPBackend({**options, "select_refit": False}, device="cpu", seed=0).fit(pair, corr)
+    assert plain.diagnostics["selection"]["chosen"] == "chamfer" and "refit" not in plain.diagnostics["selection"]
+    fitted = NDPBackend({**options, "select_refit": True}, device="cpu", seed=0).fit(pair, corr)
+    diag = fitted.diagnostics
+    sel = diag["selection"]
+    refit = sel["refit"]
+    assert sel["chosen"] == "refit" and refit["kept"] and diag["fallback"] is None
+    assert refit["radius"] == sel["agreement_radius"]
+    assert diag["refit"].startswith(f"refit with 25 of the {refit['agreeing']} of {len(corr)} correspondences")
+    with torch.no_grad():
+        inside = (chamfer_only.warp(corr.src_points) - corr.tgt_points).norm(dim=1) < refit["radius"]
+        held_out = torch.nonzero(inside).flatten()[1::2]
+        twin = float((fitted.warp(corr.src_points[held_out]) - corr.tgt_points[held_out]).norm(dim=1).median())
+    assert refit["agreeing"] == int(inside.sum()) == 50
+    assert refit["fitted"] == diag["landmarks_given"] == 25 and refit["held_out"] == 25
+    assert refit["held_out_median"]["refit"] == pytest.approx(twin, rel=1e-5)
+    assert refit["held_out_ratio"] <= refit["required_ratio"] == 0.5
+    assert diag["config"]["loss"] == "mixed" and diag["preset"] == "robust"
+    truth = pair.src + torch.tensor([0.02, 0.0, 0.01])
+    with torch.no_grad():
+        epe = {name: float((f.warp(pair.src) - truth).norm(dim=1).mean()) for name, f in
+               (("refit", fitted), ("chamfer", chamfer_only))}
+    assert epe["refit"] < 0.5 * epe["chamfer"]
+
+
+def test_refit_needs_enough_agreeing_matches():
+    """With fewer than min_trusted_landmarks matches agreeing with the kept chamfer-only fit there is nothing to
+    refit with: chamfer-only stays, and the selection says why."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.98)  # 4 right matches of 200
+    with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
+        fitted = NDPBackend({"max_iters": 40, "levels": 5, "select_refit": True}, device="cpu", seed=0).fit(pair, corr)
+    sel = fitted.diagnostics["selection"]
+    assert sel["chosen"] == "chamfer" and not sel["refit"]["kept"]
+    assert sel["refit"]["agreeing"] == 4 and "agree with the chamfer-only fit" in sel["refit"]["reason"]
+
+
+def test_refit_with_matches_only_as_precise_as_chamfer_only_is_dropped():
+    """Right matches with 2 cm of noise (learned node matches are centimetres off): chamfer-only carries them to
+    within the radius, but a refit to half of them does not carry the other half closer than chamfer-only does, so
+    the back-end keeps chamfer-only and says why."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.75, noise=0.02)
+    with pytest.warns(RuntimeWarning, match="explains the surfaces better"):
+        fitted = NDPBackend({"max_iters": 40, "levels": 5, "select_refit": True}, device="cpu", seed=0).fit(pair, corr)
+    refit = fitted.diagnostics["selection"]["refit"]
+    assert fitted.diagnostics["selection"]["chosen"] == "chamfer" and not refit["kept"]
+    assert refit["agreeing"] >= 8 and refit["held_out_ratio"] > 0.5 and "no closer" in refit["reason"]
