@@ -47,9 +47,9 @@ def repeat_seeds(config: dict, repeats: int) -> list[int]:
 
 
 def kept_fit(report: dict):
-    """Which NDP fit a ``report.json`` kept: "matched" or "chamfer" (the back-end's choice against chamfer-only),
-    "fallback" (too few trusted matches: chamfer-only without a choice), or None (no correspondences, another
-    back-end)."""
+    """Which NDP fit a ``report.json`` kept: "matched", "chamfer" or "refit" (the back-end's choice against
+    chamfer-only, and the refit of a kept chamfer-only fit), "fallback" (too few trusted matches: chamfer-only
+    without a choice), or None (no correspondences, another back-end)."""
     backend = (report.get("diagnostics") or {}).get("backend") or {}
     selection = backend.get("selection")
     if selection is not None:

@@ -121,7 +121,7 @@ class NDPBackend:
                                                                               "trust_radius", "robust_scale")}}
         if not use_chamfer:
             return matched, selection
-        if cfg.select_refit:
+        if cfg.select_refit and radius is not None:
             refit, selection["refit"] = self._refit_on_agreement(src, tgt, landmarks, weights, chamfer, cfg, radius)
             if refit is not None:
                 selection["chosen"] = "refit"

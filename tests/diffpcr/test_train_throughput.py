@@ -172,3 +172,22 @@ def test_train_with_the_cache_and_no_augmentation_ends_with_the_same_weights(tmp
     assert a.payload["step"] == b.payload["step"] == 4  # two epochs of two batches: the cache is reused
     for key, value in a.model_state.items():
         assert torch.equal(value, b.model_state[key]), key
+
+
+def test_max_pool_sends_the_gradient_of_ties_to_the_first_maximal_slot():
+    """Integer features (many exact ties), duplicate and shadow slots: the value is the amax and the gradient of
+    each (query, channel) goes to the support row of its first maximal slot (a slot-by-slot twin)."""
+    rng = np.random.default_rng(5)
+    x = torch.from_numpy(rng.integers(-2, 3, size=(50, 6)).astype(np.float64)).requires_grad_()
+    nbr = torch.from_numpy(rng.integers(0, 51, size=(37, 8)))
+    weights = torch.from_numpy(rng.normal(size=(37, 6)))
+    out = max_pool(x, nbr)
+    (out * weights).sum().backward()
+    padded = torch.cat([x.detach(), torch.zeros(1, 6, dtype=torch.float64)])
+    assert torch.equal(out.detach(), padded[nbr].amax(dim=1))
+    twin = torch.zeros(51, 6, dtype=torch.float64)
+    for i in range(37):
+        for c in range(6):
+            column = [float(padded[j, c]) for j in nbr[i].tolist()]
+            twin[int(nbr[i, column.index(max(column))]), c] += float(weights[i, c])
+    assert torch.allclose(x.grad, twin[:50], rtol=0, atol=1e-12)
