@@ -112,8 +112,7 @@ def _synthetic_sets(data: dict, split: str, pairs: int) -> dict:
 
 
 def _cactus_set(testdata: Path, cache: Path, pairs: int) -> Optional[dict]:
-    from nonrigid.convert import convert_meshes
-
+    from .options import cactus_view_pair
     from .results import CACTUS_EXTENT, cactus_pose_pairs
 
     folder = testdata / "cactus"
@@ -122,15 +121,7 @@ def _cactus_set(testdata: Path, cache: Path, pairs: int) -> Optional[dict]:
     out, commands = [], []
     for i, (a, b) in enumerate(cactus_pose_pairs(pairs)):
         path = cache / "cactus" / f"cactus{a}_cactus{b}_seed{i}_extent{CACTUS_EXTENT:g}.npz"
-        commands.append(" ".join(shlex.quote(p) for p in [
-            "nonrigid", "convert", "meshes", str(folder / f"cactus{a}.ply"), str(folder / f"cactus{b}.ply"),
-            "--views", "--preset", "4dmatch", "--seed", str(i), "--extent", f"{CACTUS_EXTENT:g}", "--out", str(path)]))
-        if not path.is_file():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                convert_meshes(folder / f"cactus{a}.ply", folder / f"cactus{b}.ply", path, views=True,
-                               preset="4dmatch", seed=i, extent=CACTUS_EXTENT)
+        commands.append(cactus_view_pair(folder, a, b, path, i, CACTUS_EXTENT))
         out.append((f"cactus/cactus{a}_cactus{b}.npz", path))
     return {"pairs": out, "info": {"root": str(folder), "split": "real test pairs", "commands": commands}}
 

@@ -8,8 +8,10 @@ entry point, and receives them back as a plain dict (``vars(args)``, argparse's 
 from __future__ import annotations
 
 import argparse
+import shlex
+from pathlib import Path
 
-__all__ = ["add_bench_options", "data_folders", "kept_fit", "repeat_seeds"]
+__all__ = ["add_bench_options", "cactus_view_pair", "data_folders", "kept_fit", "repeat_seeds"]
 
 
 def add_bench_options(parser: argparse.ArgumentParser) -> None:
@@ -55,3 +57,22 @@ def kept_fit(report: dict):
     if selection is not None:
         return selection.get("chosen")
     return "fallback" if backend.get("fallback") else None
+
+
+def cactus_view_pair(folder: Path, a: int, b: int, path: Path, seed: int, extent: float) -> str:
+    """Render cactus pose ``a`` -> ``b`` of ``folder`` (``cactus{a}.ply``, ``cactus{b}.ply``) as a 4DMatch-style pair
+    of partial views to ``path`` unless it is there already; returns the ``nonrigid convert meshes`` command that
+    makes the same file. Raises ``nonrigid.errors.InputError`` where a view cannot be rendered."""
+    import warnings
+
+    from nonrigid.convert import convert_meshes
+
+    source, target = Path(folder) / f"cactus{a}.ply", Path(folder) / f"cactus{b}.ply"
+    if not Path(path).is_file():
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            convert_meshes(source, target, Path(path), views=True, preset="4dmatch", seed=seed, extent=extent)
+    return " ".join(shlex.quote(part) for part in [
+        "nonrigid", "convert", "meshes", str(source), str(target), "--views", "--preset", "4dmatch", "--seed",
+        str(seed), "--extent", f"{extent:g}", "--out", str(path)])

@@ -47,7 +47,6 @@ import statistics
 import shlex
 import time
 import traceback
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -675,7 +674,7 @@ def _synthetic_pairs(run: _Run, name: str) -> tuple[list[PairSource], dict]:
 
 
 def _cactus_pairs(run: _Run) -> tuple[list[PairSource], dict]:
-    from nonrigid.convert import convert_meshes
+    from .options import cactus_view_pair
 
     folder = run.opts.testdata / "cactus"
     if run.opts.cactus_pairs == 0:
@@ -687,19 +686,11 @@ def _cactus_pairs(run: _Run) -> tuple[list[PairSource], dict]:
     pairs, failures, commands = [], [], []
     for i, (a, b) in enumerate(cactus_pose_pairs(run.opts.cactus_pairs)):
         path = out_dir / f"cactus{a}_cactus{b}_seed{i}_extent{run.opts.cactus_extent:g}.npz"
-        commands.append(" ".join(shlex.quote(p) for p in [
-            "nonrigid", "convert", "meshes", str(folder / f"cactus{a}.ply"), str(folder / f"cactus{b}.ply"),
-            "--views", "--preset", "4dmatch", "--seed", str(i), "--extent", f"{run.opts.cactus_extent:g}",
-            "--out", str(path)]))
-        if not path.is_file():
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    convert_meshes(folder / f"cactus{a}.ply", folder / f"cactus{b}.ply", path, views=True,
-                                   preset="4dmatch", seed=i, extent=run.opts.cactus_extent)
-            except InputError as exc:
-                failures.append(f"cactus{a} -> cactus{b} (seed {i}): {exc.message}")
-                continue
+        try:
+            commands.append(cactus_view_pair(folder, a, b, path, i, run.opts.cactus_extent))
+        except InputError as exc:
+            failures.append(f"cactus{a} -> cactus{b} (seed {i}): {exc.message}")
+            continue
         pairs.append(PairSource(f"cactus/cactus{a}_cactus{b}.npz", path, file_sha256(path)[:16]))
     if not pairs:
         raise _Skip("no cactus view pair could be rendered: " + "; ".join(failures))

@@ -151,9 +151,7 @@ def ndp_table(folders: list, weights: Optional[str], log, every: int = 5) -> dic
 
 def _select_jobs(folders: list, testdata: Path, scratch: Path, every: int) -> list:
     """[(kind, name, how to load)] of the ``select`` table: synthetic pairs, cactus views, complete cactus meshes."""
-    import warnings
-
-    from nonrigid.convert import convert_meshes
+    from .options import cactus_view_pair
 
     jobs = [("synthetic", name, {"pair": path}) for name, path in validation_pairs(folders)[::every]]
     cactus = Path(testdata) / "cactus"
@@ -161,10 +159,7 @@ def _select_jobs(folders: list, testdata: Path, scratch: Path, every: int) -> li
         return jobs
     for i, (a, b) in enumerate(CACTUS_VAL_POSES):
         path = scratch / f"cactus{a}_{b}.npz"
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            convert_meshes(cactus / f"cactus{a}.ply", cactus / f"cactus{b}.ply", path, views=True,
-                           preset="4dmatch", seed=100 + i, extent=1.5)
+        cactus_view_pair(cactus, a, b, path, 100 + i, 1.5)
         jobs.append(("cactus views", f"cactus{a}_{b} views", {"pair": path}))
     jobs += [("cactus meshes", f"cactus{a}_{b} meshes", {"source": cactus / f"cactus{a}.ply",
                                                          "target": cactus / f"cactus{b}.ply"})
