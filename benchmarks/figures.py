@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from nonrigid.fsutil import atomic_path
 from nonrigid.metrics import coarse_gt_target, inlier_ratio
