@@ -183,7 +183,8 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     matcher = Pipeline(base)
     fits = {"matched": Pipeline({**base, "backend": {"name": "ndp", "select_against_chamfer": False}}),
             "chamfer": Pipeline({**base, "matcher": {"name": "none"}})}
-    default_backend = Pipeline(base)  # the back-end as shipped, run where the default rule keeps chamfer-only
+    # the back-end with the opt-in refit of a kept chamfer-only fit, run where the default rule keeps chamfer-only
+    default_backend = Pipeline({**base, "backend": {"name": "ndp", "select_refit": True}})
     robust = preset("robust")
     ratios = (robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
     rows = []
@@ -213,7 +214,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                                       landmarks=landmarks, radius=radius)
                 row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,
                               "fallback": result.diagnostics.get("backend", {}).get("fallback")}
-            if robust.select_refit and prefer_chamfer(row["matched"], row["chamfer"], *ratios):
+            if prefer_chamfer(row["matched"], row["chamfer"], *ratios):
                 # what the refit on the matches chamfer-only agrees with gives (ndp/backend.py), where it runs
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -260,7 +261,7 @@ def select_rules(rows: list) -> dict:
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
         }
     refits = [r["default"] if "default" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
-    if any("default" in r for r in rows):  # the default back-end, refit included, where the rule kept chamfer-only
+    if any("default" in r for r in rows):  # the back-end with select_refit, where the rule kept chamfer-only
         rules[rule_label(*default)]["with_refit"] = {
             "EPE": float(np.mean([f["EPE"] for f in refits])), "AccR": float(np.mean([f["AccR"] for f in refits])),
             "refits_kept": sum(r["default"].get("chosen") == "refit" for r in rows if "default" in r),
@@ -297,7 +298,7 @@ def markdown(kind: str, table: dict) -> str:
             lines.append(f"| {name} | {rule['EPE'] * 1000:.1f} mm | {rule['AccR']:.1f} % | {rule['best_of_two']} of {n} |")
             if "with_refit" in rule:
                 r = rule["with_refit"]
-                lines.append(f"| **{label} + refit on the agreeing matches (the back-end)** | {r['EPE'] * 1000:.1f} mm"
+                lines.append(f"| **{label} + refit on the agreeing matches (select_refit, opt-in)** | {r['EPE'] * 1000:.1f} mm"
                              f" | {r['AccR']:.1f} % | refit kept on {r['refits_kept']} of {r['refits_tried']} |")
         for label, mean in table["means"].items():
             lines.append(f"| always {label} | {mean['EPE'] * 1000:.1f} mm | "

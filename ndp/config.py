@@ -210,7 +210,7 @@ PRESETS: dict[str, dict] = {
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
-        "select_agreement_ratio": 0.9, "select_refit": True,
+        "select_agreement_ratio": 0.9,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of
@@ -226,8 +226,7 @@ _NOTES = {
     "lndp": "LNDP (config/LNDP.yaml): landmark loss only, 10 levels; stop_loss 1e-6, not 1e-4 (docs/NDP.md)",
     "reference_consecutive": "the reference with consecutive-stall patience: the default without correspondences",
     "mixed": "landmarks (Geman-McClure, confidence-weighted) + 0.1 x truncated chamfer (docs/NDP.md)",
-    "robust": "mixed with an annealed robust scale, checked against a chamfer-only fit (refit with the matches it "
-              "agrees with where they are precise): the default with correspondences "
+    "robust": "mixed with an annealed robust scale and a chamfer-only refit: the default with correspondences "
               "(docs/PRUNING.md)",
     "chamfer_landmarks": "chamfer NDP plus user landmarks as an l2 term (chamfer weight 0.1): the default when the "
                          "only correspondences are the user's landmarks (docs/REFINE.md)",

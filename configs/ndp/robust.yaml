@@ -1,5 +1,5 @@
 # NDP back-end preset `robust` (ndp/config.py PRESETS):
-# mixed with an annealed robust scale, checked against a chamfer-only fit (refit with the matches it agrees with where they are precise): the default with correspondences (docs/PRUNING.md).
+# mixed with an annealed robust scale and a chamfer-only refit: the default with correspondences (docs/PRUNING.md).
 # A pipeline config:
 #   nonrigid run --config configs/ndp/robust.yaml --source A --target B
 # is `--set backend.preset=robust`.
@@ -43,7 +43,7 @@
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0
 #   select_agreement_ratio: 0.9  *
-#   select_refit: true  *
+#   select_refit: false
 #   select_refit_ratio: 0.5
 #   use_confidence: true  *
 #   min_landmarks: 3
