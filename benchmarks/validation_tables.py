@@ -184,7 +184,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     fits = {"matched": Pipeline({**base, "backend": {"name": "ndp", "select_against_chamfer": False}}),
             "chamfer": Pipeline({**base, "matcher": {"name": "none"}})}
     # the back-end with the opt-in refit of a kept chamfer-only fit, run where the default rule keeps chamfer-only
-    default_backend = Pipeline({**base, "backend": {"name": "ndp", "select_refit": True}})
+    refit_backend = Pipeline({**base, "backend": {"name": "ndp", "select_refit": True}})
     robust = preset("robust")
     ratios = (robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
     rows = []
@@ -208,7 +208,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                     backend = result.diagnostics.get("backend", {})
                     kept = result.correspondences
                     landmarks = used_landmarks(kept.src_points.float(), kept.tgt_points.float(), kept.confidence,
-                                               backend["config"]["use_confidence"])
+                                               backend["config"]["use_confidence"])[:2]
                     radius = backend.get("trust_radius")
                 signals = fit_signals(pair.src.float(), pair.tgt.float(), result.deformation.warp, seed=seed,
                                       landmarks=landmarks, radius=radius)
@@ -218,7 +218,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                 # what the refit on the matches chamfer-only agrees with gives (ndp/backend.py), where it runs
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    result = default_backend.register(pair, corr, seed=seed)
+                    result = refit_backend.register(pair, corr, seed=seed)
                 selection = result.diagnostics.get("backend", {}).get("selection") or {}
                 row["default"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
                                   "chosen": selection.get("chosen"), "refit": selection.get("refit")}
@@ -260,8 +260,8 @@ def select_rules(rows: list) -> dict:
             "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
         }
-    refits = [r["default"] if "default" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
     if any("default" in r for r in rows):  # the back-end with select_refit, where the rule kept chamfer-only
+        refits = [r["default"] if "default" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
         rules[rule_label(*default)]["with_refit"] = {
             "EPE": float(np.mean([f["EPE"] for f in refits])), "AccR": float(np.mean([f["AccR"] for f in refits])),
             "refits_kept": sum(r["default"].get("chosen") == "refit" for r in rows if "default" in r),

@@ -98,7 +98,8 @@ class NDPBackend:
         chamfer = NDPOptimizer(chamfer_cfg).fit(src, tgt)
         # agreement: the correspondences the matched fit used, within its trust radius
         radius = matched.diagnostics.get("trust_radius")
-        landmarks = used_landmarks(src_l, tgt_l, weights, cfg.use_confidence)
+        used_src, used_tgt, used_weights = used_landmarks(src_l, tgt_l, weights, cfg.use_confidence)
+        landmarks = (used_src, used_tgt)
         signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed, landmarks=landmarks,
                                      radius=radius)
                    for name, result in (("matched", matched), ("chamfer", chamfer))}
@@ -122,7 +123,8 @@ class NDPBackend:
         if not use_chamfer:
             return matched, selection
         if cfg.select_refit and radius is not None:
-            refit, selection["refit"] = self._refit_on_agreement(src, tgt, landmarks, weights, chamfer, cfg, radius)
+            refit, selection["refit"] = self._refit_on_agreement(src, tgt, landmarks, used_weights, chamfer,
+                                                                 signals["chamfer"], cfg, radius)
             if refit is not None:
                 selection["chosen"] = "refit"
                 return refit, selection
@@ -130,9 +132,10 @@ class NDPBackend:
         return chamfer, selection
 
     def _refit_on_agreement(self, src: torch.Tensor, tgt: torch.Tensor, landmarks: tuple, weights: torch.Tensor,
-                            chamfer, cfg: NDPConfig, radius: float):
-        """The kept chamfer-only fit, sharpened by the fitted correspondences ``landmarks`` it carries to within
-        ``radius``, if they are precise enough to: refit (``cfg``) with every other one of them and check the rest.
+                            chamfer, chamfer_signals: dict, cfg: NDPConfig, radius: float):
+        """The kept chamfer-only fit, sharpened by the fitted correspondences ``landmarks`` (weights ``weights``) it
+        carries to within ``radius``, if they are precise enough to: refit (``cfg``) with every other one of them and
+        check the rest. ``chamfer_signals``: the chamfer-only fit's ``fit_signals`` on the same landmarks and radius.
         Returns (the refit's optimiser result, or None to keep chamfer-only; diagnostics).
 
         Matches that agree with a right chamfer fit only to within their own noise (learned node matches are
@@ -144,7 +147,6 @@ class NDPBackend:
 
         src_l, tgt_l = landmarks
         ok = torch.nonzero(agreeing(chamfer.deformation.warp, src_l, tgt_l, radius)).flatten()
-        used = weights[weights > 0] if cfg.use_confidence else weights
         need = max(cfg.min_trusted_landmarks, 2 * cfg.min_landmarks)
         info = {"agreeing": int(ok.numel()), "of": int(src_l.shape[0]), "radius": radius, "kept": False}
         if ok.numel() < need:
@@ -152,7 +154,7 @@ class NDPBackend:
                               f"(< {need})")
             return None, info
         fit_idx, check_idx = ok[0::2], ok[1::2]
-        refit = NDPOptimizer(cfg).fit(src, tgt, src_l[fit_idx], tgt_l[fit_idx], used[fit_idx])
+        refit = NDPOptimizer(cfg).fit(src, tgt, src_l[fit_idx], tgt_l[fit_idx], weights[fit_idx])
         with torch.no_grad():
             held = {name: float((result.deformation.warp(src_l[check_idx]).to(tgt_l.dtype) - tgt_l[check_idx])
                                 .norm(dim=1).median()) for name, result in (("refit", refit), ("chamfer", chamfer))}
@@ -160,10 +162,9 @@ class NDPBackend:
         info.update(fitted=int(fit_idx.numel()), held_out=int(check_idx.numel()), held_out_median=held,
                     held_out_ratio=ratio, required_ratio=cfg.select_refit_ratio,
                     landmarks_trusted=refit.diagnostics.get("landmarks_trusted"))
-        signals = {name: fit_signals(src, tgt, result.deformation.warp, seed=cfg.seed, landmarks=landmarks,
-                                     radius=radius) for name, result in (("refit", refit), ("chamfer", chamfer))}
-        info["signals"] = signals["refit"]
-        info["rule_prefers_chamfer"] = prefer_chamfer(signals["refit"], signals["chamfer"], cfg.select_chamfer_ratio,
+        info["signals"] = fit_signals(src, tgt, refit.deformation.warp, seed=cfg.seed, landmarks=landmarks,
+                                      radius=radius)
+        info["rule_prefers_chamfer"] = prefer_chamfer(info["signals"], chamfer_signals, cfg.select_chamfer_ratio,
                                                       cfg.select_distortion_ratio, cfg.select_agreement_ratio)
         if ratio > cfg.select_refit_ratio:
             info["reason"] = (f"the refit carries the held-out agreeing matches no closer than chamfer-only does "

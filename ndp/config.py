@@ -117,8 +117,9 @@ class NDPConfig:
     fit's trust radius (ndp/select.py; None: no agreement test)."""
     select_refit: bool = False
     """When the chamfer-only fit is kept (select_against_chamfer), refit with the correspondences it agrees with
-    (within the agreement radius; at least min_trusted_landmarks of them) and keep the refit unless the rule still
-    prefers chamfer-only over it (ndp/select.py): matches a right chamfer fit confirms then sharpen it."""
+    (within the agreement radius; at least max(min_trusted_landmarks, 2 · min_landmarks) of them), subject to the
+    held-out test of select_refit_ratio, and keep the refit unless the rule still prefers chamfer-only over it
+    (ndp/backend.py, ndp/select.py): matches a right chamfer fit confirms then sharpen it."""
     select_refit_ratio: float = 0.5
     """The refit (select_refit) is fitted to every other agreeing match and kept only when it carries the others to
     within this times chamfer-only's median residual on them (ndp/backend.py)."""

@@ -99,10 +99,11 @@ def agreeing(warp: Callable[[torch.Tensor], torch.Tensor], src_l: torch.Tensor, 
 
 
 def used_landmarks(src_l: torch.Tensor, tgt_l: torch.Tensor, weights: torch.Tensor, use_confidence: bool) -> tuple:
-    """The correspondences a fit was fitted to, for ``agreement``: those of positive weight when the fit weights
-    them by confidence, all of them otherwise. (src_l, tgt_l) (K, 3), weights (K,) -> ((K', 3), (K', 3))."""
+    """The correspondences a fit was fitted to, for ``agreement``, and their weights: those of positive weight when
+    the fit weights them by confidence, all of them otherwise. (src_l, tgt_l) (K, 3), weights (K,) ->
+    ((K', 3), (K', 3), (K',))."""
     keep = weights > 0 if use_confidence else torch.ones_like(weights, dtype=torch.bool)
-    return src_l[keep], tgt_l[keep]
+    return src_l[keep], tgt_l[keep], weights[keep]
 
 
 def rule_tests(matched: dict, chamfer: dict, chamfer_ratio: float, distortion_ratio: float | None,

@@ -132,10 +132,11 @@ def test_rule_tests_name_the_test_that_passed_and_the_dropped_ones():
 def test_used_landmarks_are_the_positive_weight_ones_when_weighted():
     src_l, tgt_l = _cloud(6, 11), _cloud(6, 12)
     weights = torch.tensor([1.0, 0.0, 0.5, 0.0, 2.0, 0.1], dtype=torch.float64)
-    s, t = used_landmarks(src_l, tgt_l, weights, use_confidence=True)
+    s, t, w = used_landmarks(src_l, tgt_l, weights, use_confidence=True)
     assert torch.equal(s, src_l[[0, 2, 4, 5]]) and torch.equal(t, tgt_l[[0, 2, 4, 5]])
-    s, t = used_landmarks(src_l, tgt_l, weights, use_confidence=False)
-    assert torch.equal(s, src_l) and torch.equal(t, tgt_l)
+    assert torch.equal(w, weights[[0, 2, 4, 5]])
+    s, t, w = used_landmarks(src_l, tgt_l, weights, use_confidence=False)
+    assert torch.equal(s, src_l) and torch.equal(t, tgt_l) and torch.equal(w, weights)
 
 
 def _complete_pair(n: int = 400) -> PointCloudPair:
