@@ -106,8 +106,21 @@ class NDPBackend:
         ratios = (cfg.select_chamfer_ratio, cfg.select_distortion_ratio, cfg.select_agreement_ratio)
         m, c = signals["matched"], signals["chamfer"]
         use_chamfer = prefer_chamfer(m, c, *ratios)
+        holdout = None
+        if (not use_chamfer and cfg.select_holdout and radius is not None and cfg.select_agreement_ratio is not None
+                and rule_tests(m, c, *ratios)["chamfer"]):
+            # chamfer-only explains the data clearly better, but is more distorted and the matched fit agrees with
+            # more of the matches: ask whether it still does on matches it was not fitted to
+            holdout = self._holdout_agreement(src, tgt, landmarks, used_weights, chamfer, cfg, radius)
+            use_chamfer = holdout["prefers_chamfer"]
         reason = None
-        if use_chamfer:
+        if use_chamfer and holdout is not None:
+            reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} "
+                      f"against {m['chamfer']:.4g} m) and carries as many correspondences the matched fit did not see "
+                      f"to within {radius:.3g} m of their targets as a fit to the others does "
+                      f"({holdout['agreement']['chamfer']:.0%} of {holdout['held_out']}, against "
+                      f"{holdout['agreement']['half']:.0%})")
+        elif use_chamfer:
             why = (f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})"
                    if rule_tests(m, c, *ratios)["distortion"]
                    else f"and keeps the matched fit's inliers ({c['agreement']:.0%} of the matches within "
@@ -117,7 +130,7 @@ class NDPBackend:
                       f"against {m['chamfer']:.4g} m) {why}").rstrip()
         selection = {"chosen": "chamfer" if use_chamfer else "matched", "signals": signals, "reason": reason,
                      "chamfer_ratio": cfg.select_chamfer_ratio, "distortion_ratio": cfg.select_distortion_ratio,
-                     "agreement_ratio": cfg.select_agreement_ratio, "agreement_radius": radius,
+                     "agreement_ratio": cfg.select_agreement_ratio, "agreement_radius": radius, "holdout": holdout,
                      "matched_fit": {k: matched.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted",
                                                                               "trust_radius", "robust_scale")}}
         if not use_chamfer:
@@ -130,6 +143,45 @@ class NDPBackend:
                 return refit, selection
         warnings.warn(f"NDP: {reason}; the correspondences are not used", RuntimeWarning, stacklevel=3)
         return chamfer, selection
+
+    def _holdout_agreement(self, src: torch.Tensor, tgt: torch.Tensor, landmarks: tuple, weights: torch.Tensor,
+                           chamfer, cfg: NDPConfig, radius: float) -> dict:
+        """The agreement test on correspondences a fit did not see (``select_holdout``): fit ``cfg`` to every other
+        one of the used correspondences ``landmarks`` (weights ``weights``) and measure the fraction of the rest that
+        this fit, and the chamfer-only fit ``chamfer``, carry to within ``radius`` of their targets. Returns the
+        diagnostics, with ``prefers_chamfer``: chamfer-only's fraction >= select_agreement_ratio x the fit's, and
+        chamfer-only carries at least min_trusted_landmarks of the held-out matches (the evidence the fallback asks
+        of a fit to trust it; on a low-overlap validation pair both carried 2 of 53, and chamfer-only was 0.15 m
+        worse).
+
+        A fit agrees with the matches it was fitted to by construction, outliers that the robust scale let through
+        included; matches that carry information beyond the surfaces also predict matches left out, and wrong ones
+        (random, or a consistent error of one region that the rest contradicts) do not."""
+        from .select import agreeing
+
+        src_l, tgt_l = landmarks
+        num = int(src_l.shape[0])
+        need = 2 * max(cfg.min_trusted_landmarks, cfg.min_landmarks)
+        info = {"used": num, "required": need, "prefers_chamfer": False, "ratio": cfg.select_agreement_ratio}
+        if num < need:
+            info["reason"] = f"{num} used correspondences (< {need}): the agreement test on the fitted ones decides"
+            return info
+        fit_idx = torch.arange(0, num, 2, device=src_l.device)
+        check_idx = torch.arange(1, num, 2, device=src_l.device)
+        half = NDPOptimizer(cfg).fit(src, tgt, src_l[fit_idx], tgt_l[fit_idx], weights[fit_idx])
+        agree = {name: agreeing(warp, src_l[check_idx], tgt_l[check_idx], radius)
+                 for name, warp in (("half", half.deformation.warp), ("chamfer", chamfer.deformation.warp))}
+        agreement = {name: float(a.to(src_l.dtype).mean()) for name, a in agree.items()}
+        carried = int(agree["chamfer"].sum())
+        prefers = (agreement["chamfer"] >= cfg.select_agreement_ratio * agreement["half"]
+                   and carried >= cfg.min_trusted_landmarks)
+        info.update(fitted=int(fit_idx.numel()), held_out=int(check_idx.numel()), agreement=agreement,
+                    chamfer_carries=carried, prefers_chamfer=bool(prefers), radius=radius,
+                    half_fit={k: half.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted")})
+        info["reason"] = (f"held out {info['held_out']}: a fit to the other {info['fitted']} carries "
+                          f"{agreement['half']:.0%} of them to within {radius:.3g} m, chamfer-only "
+                          f"{agreement['chamfer']:.0%}")
+        return info
 
     def _refit_on_agreement(self, src: torch.Tensor, tgt: torch.Tensor, landmarks: tuple, weights: torch.Tensor,
                             chamfer, chamfer_signals: dict, cfg: NDPConfig, radius: float):

@@ -123,6 +123,14 @@ class NDPConfig:
     select_refit_ratio: float = 0.5
     """The refit (select_refit) is fitted to every other agreeing match and kept only when it carries the others to
     within this times chamfer-only's median residual on them (ndp/backend.py)."""
+    select_holdout: bool = False
+    """Where the agreement test decides (the chamfer-only fit explains the data clearly better but is more distorted),
+    measure the matched fit's agreement on correspondences it did not see: fit to every other used correspondence and
+    count how many of the rest that fit carries to within the agreement radius, against chamfer-only on the same
+    rest (select_agreement_ratio applies to these two, and chamfer-only must carry at least min_trusted_landmarks of
+    them; ndp/backend.py). A fit agrees with the matches it was fitted
+    to by construction, so its own agreement overstates how much the matches tell; needs at least
+    2 · max(min_trusted_landmarks, min_landmarks) used correspondences, otherwise the plain agreement test stays."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -211,7 +219,7 @@ PRESETS: dict[str, dict] = {
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
-        "select_agreement_ratio": 0.9,
+        "select_agreement_ratio": 0.9, "select_holdout": True,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

@@ -45,6 +45,7 @@
 #   select_agreement_ratio: null
 #   select_refit: false
 #   select_refit_ratio: 0.5
+#   select_holdout: false
 #   use_confidence: true  *
 #   min_landmarks: 3
 backend:

@@ -45,6 +45,7 @@
 #   select_agreement_ratio: 0.9  *
 #   select_refit: false
 #   select_refit_ratio: 0.5
+#   select_holdout: true  *
 #   use_confidence: true  *
 #   min_landmarks: 3
 backend:

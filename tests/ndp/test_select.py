@@ -275,3 +275,108 @@ def test_refit_with_matches_only_as_precise_as_chamfer_only_is_dropped():
     refit = fitted.diagnostics["selection"]["refit"]
     assert fitted.diagnostics["selection"]["chosen"] == "chamfer" and not refit["kept"]
     assert refit["agreeing"] >= 8 and refit["held_out_ratio"] > 0.5 and "no closer" in refit["reason"]
+
+
+def _fixed_warp(shift):
+    """A stand-in optimiser result whose deformation moves every point by ``shift`` (the chamfer-only fit)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(deformation=SimpleNamespace(warp=lambda p: p + shift.to(p.dtype)))
+
+
+def test_holdout_agreement_of_exact_matches_against_slow_twins():
+    """Exact matches of the pair's motion: a fit to every other one carries the held-out ones to their targets, a
+    chamfer-only fit that does not move carries none of them; both fractions against slow twins."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 4, 0.0)
+    backend = NDPBackend({"max_iters": 40, "levels": 5, "select_holdout": True}, device="cpu", seed=0)
+    cfg = backend._config(has_correspondences=True)
+    still = _fixed_warp(torch.zeros(3))
+    radius = 0.01
+    info = backend._holdout_agreement(pair.src, pair.tgt, (corr.src_points, corr.tgt_points), corr.confidence, still,
+                                      cfg, radius)
+    assert info["used"] == 100 and info["fitted"] == 50 and info["held_out"] == 50
+    # the chamfer-only stand-in leaves every held-out source point 0.0224 m from its target
+    held = range(1, 100, 2)
+    twin = sum(float((corr.src_points[i] - corr.tgt_points[i]).norm()) < radius for i in held) / 50
+    assert info["agreement"]["chamfer"] == twin == 0.0
+    assert info["agreement"]["half"] >= 0.9 and not info["prefers_chamfer"]
+    assert info["half_fit"]["landmarks_given"] == 50
+    # the true motion as the chamfer-only fit: it carries every held-out match, so it is preferred
+    truth = _fixed_warp(torch.tensor([0.02, 0.0, 0.01]))
+    info = backend._holdout_agreement(pair.src, pair.tgt, (corr.src_points, corr.tgt_points), corr.confidence, truth,
+                                      cfg, radius)
+    assert info["agreement"]["chamfer"] == 1.0 and info["prefers_chamfer"]
+
+
+@pytest.mark.parametrize("num_wrong", [140, 194])
+def test_holdout_agreement_prefers_chamfer_when_the_matches_add_nothing(num_wrong):
+    """70 % of the targets random: the right 30 % are all a fit to half the matches can carry, and a chamfer-only
+    fit on the true motion carries as many of the held-out ones, so it is preferred. 97 % random: it still carries
+    as many, but fewer than min_trusted_landmarks, which is no evidence either way: not preferred."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.0)
+    gen = torch.Generator().manual_seed(5)
+    wrong = torch.randperm(len(corr), generator=gen)[:num_wrong]
+    tgt_l = corr.tgt_points.clone()
+    tgt_l[wrong] = pair.tgt[torch.randint(0, pair.tgt.shape[0], (num_wrong,), generator=gen)]
+    backend = NDPBackend({"max_iters": 40, "levels": 5, "select_holdout": True}, device="cpu", seed=0)
+    cfg = backend._config(has_correspondences=True)
+    truth = _fixed_warp(torch.tensor([0.02, 0.0, 0.01]))
+    info = backend._holdout_agreement(pair.src, pair.tgt, (corr.src_points, tgt_l), corr.confidence, truth, cfg,
+                                      0.04)
+    right = torch.ones(len(corr), dtype=torch.bool)
+    right[wrong] = False
+    assert info["agreement"]["chamfer"] >= float(right[1::2].double().mean()) - 1e-6
+    assert info["agreement"]["half"] <= info["agreement"]["chamfer"] / cfg.select_agreement_ratio
+    held = torch.arange(1, len(corr), 2)
+    twin = sum(float((corr.src_points[i] + torch.tensor([0.02, 0.0, 0.01]) - tgt_l[i]).norm()) < 0.04 for i in held)
+    assert info["chamfer_carries"] == twin
+    assert info["prefers_chamfer"] == (twin >= cfg.min_trusted_landmarks) == (num_wrong == 140)
+
+
+def test_holdout_agreement_needs_enough_matches():
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 40, 0.0)  # 10 matches < 2 x min_trusted_landmarks
+    backend = NDPBackend({"max_iters": 40, "levels": 5, "select_holdout": True}, device="cpu", seed=0)
+    cfg = backend._config(has_correspondences=True)
+    info = backend._holdout_agreement(pair.src, pair.tgt, (corr.src_points, corr.tgt_points), corr.confidence,
+                                      _fixed_warp(torch.zeros(3)), cfg, 0.04)
+    assert info["required"] == 16 and info["used"] == 10 and not info["prefers_chamfer"]
+    assert "agreement" not in info and "decides" in info["reason"]
+
+
+@pytest.mark.parametrize("prefers", [True, False])
+def test_backend_asks_the_holdout_test_only_where_agreement_decides(monkeypatch, prefers):
+    """Ratios that make the chamfer test pass and both other tests fail: the rule alone keeps the matched fit; with
+    select_holdout the held-out test decides (here a stand-in), and the back-end records it."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.0)
+    calls = []
+
+    def stand_in(self, src, tgt, landmarks, weights, chamfer, cfg, radius):
+        calls.append(int(landmarks[0].shape[0]))
+        return {"prefers_chamfer": prefers, "held_out": 100, "agreement": {"half": 0.5, "chamfer": 0.6},
+                "reason": "stand-in"}
+
+    monkeypatch.setattr(NDPBackend, "_holdout_agreement", stand_in)
+    options = {"max_iters": 40, "levels": 5, "select_chamfer_ratio": 100.0, "select_distortion_ratio": 0.0,
+               "select_agreement_ratio": 100.0}
+    plain = NDPBackend({**options, "select_holdout": False}, device="cpu", seed=0).fit(pair, corr)
+    assert plain.diagnostics["selection"]["chosen"] == "matched" and plain.diagnostics["selection"]["holdout"] is None
+    assert not calls
+    if prefers:
+        with pytest.warns(RuntimeWarning, match="did not see"):
+            fitted = NDPBackend({**options, "select_holdout": True}, device="cpu", seed=0).fit(pair, corr)
+    else:
+        fitted = NDPBackend({**options, "select_holdout": True}, device="cpu", seed=0).fit(pair, corr)
+    sel = fitted.diagnostics["selection"]
+    assert calls == [len(corr)] and sel["holdout"]["reason"] == "stand-in"
+    assert sel["chosen"] == ("chamfer" if prefers else "matched")
+    if prefers:
+        assert "did not see" in fitted.diagnostics["fallback"] and "60% of 100, against 50%" in sel["reason"]
+        assert fitted.diagnostics["config"]["loss"] == "chamfer"
+    # the chamfer test failing (ratio 0): the held-out test is not asked
+    calls.clear()
+    NDPBackend({**options, "select_chamfer_ratio": 0.0, "select_holdout": True}, device="cpu", seed=0).fit(pair, corr)
+    assert not calls
