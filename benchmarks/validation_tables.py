@@ -173,7 +173,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
     import warnings
 
     from ndp.config import preset
-    from ndp.select import fit_signals, prefer_chamfer, used_landmarks
+    from ndp.select import fit_signals, prefer_chamfer, rule_tests, used_landmarks
     from nonrigid.io import load_4dmatch_npz
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
@@ -185,6 +185,7 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
             "chamfer": Pipeline({**base, "matcher": {"name": "none"}})}
     # the back-end with the opt-in refit of a kept chamfer-only fit, run where the default rule keeps chamfer-only
     refit_backend = Pipeline({**base, "backend": {"name": "ndp", "select_refit": True}})
+    default_backend = Pipeline(base)  # with select_holdout, run where the agreement test decides
     robust = preset("robust")
     ratios = (robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
     rows = []
@@ -222,6 +223,14 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                 selection = result.diagnostics.get("backend", {}).get("selection") or {}
                 row["default"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
                                   "chosen": selection.get("chosen"), "refit": selection.get("refit")}
+            elif robust.select_holdout and rule_tests(row["matched"], row["chamfer"], *ratios)["chamfer"]:
+                # the agreement test decides: the default back-end measures it on held-out matches (ndp/backend.py)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    result = default_backend.register(pair, corr, seed=seed)
+                selection = result.diagnostics.get("backend", {}).get("selection") or {}
+                row["holdout"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
+                                  "chosen": selection.get("chosen"), "holdout": selection.get("holdout")}
             rows.append(row)
             log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
                 f"{row['matched']['distortion']:.3f}, agreement {row['matched']['agreement']}), chamfer-only "
@@ -266,6 +275,12 @@ def select_rules(rows: list) -> dict:
             "EPE": float(np.mean([f["EPE"] for f in refits])), "AccR": float(np.mean([f["AccR"] for f in refits])),
             "refits_kept": sum(r["default"].get("chosen") == "refit" for r in rows if "default" in r),
             "refits_tried": sum("default" in r for r in rows)}
+    if any("holdout" in r for r in rows):  # the default back-end, where the held-out agreement test decided
+        picks = [r["holdout"] if "holdout" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
+        rules[rule_label(*default)]["with_holdout"] = {
+            "EPE": float(np.mean([f["EPE"] for f in picks])), "AccR": float(np.mean([f["AccR"] for f in picks])),
+            "chamfer_kept": sum(r["holdout"].get("chosen") == "chamfer" for r in rows if "holdout" in r),
+            "tried": sum("holdout" in r for r in rows)}
     means = {label: {"EPE": float(np.mean([r[label]["EPE"] for r in rows])),
                      "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in ("matched", "chamfer")}
     means["oracle"] = {"EPE": float(np.mean([min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r in rows]))}
@@ -286,6 +301,8 @@ def markdown(kind: str, table: dict) -> str:
             if "default" in row:  # the refit's outcome where it ran
                 d = row["default"]
                 chosen = f"{d['chosen']} ({d['EPE'] * 1000:.1f} mm)" if d["chosen"] == "refit" else d["chosen"]
+            elif "holdout" in row:  # the held-out agreement test's, where it decided
+                chosen = f"{row['holdout']['chosen']} (held out)"
             lines.append(f"| {row['kind']}: {row['pair']} | {row['matches']} | {m['EPE'] * 1000:.1f} mm | "
                          f"{m['distortion']:.3f} | {m['chamfer'] * 1000:.1f} mm | {agreement(m)} | "
                          f"{c['EPE'] * 1000:.1f} mm | {c['distortion']:.3f} | {c['chamfer'] * 1000:.1f} mm | "
@@ -300,6 +317,11 @@ def markdown(kind: str, table: dict) -> str:
                 r = rule["with_refit"]
                 lines.append(f"| **{label} + refit on the agreeing matches (select_refit, opt-in)** | {r['EPE'] * 1000:.1f} mm"
                              f" | {r['AccR']:.1f} % | refit kept on {r['refits_kept']} of {r['refits_tried']} |")
+            if "with_holdout" in rule:
+                r = rule["with_holdout"]
+                lines.append(f"| **{label}, agreement on held-out matches (select_holdout, the default back-end)** | "
+                             f"{r['EPE'] * 1000:.1f} mm | {r['AccR']:.1f} % | chamfer-only kept on {r['chamfer_kept']} "
+                             f"of {r['tried']} |")
         for label, mean in table["means"].items():
             lines.append(f"| always {label} | {mean['EPE'] * 1000:.1f} mm | "
                          f"{mean.get('AccR', float('nan')):.1f} % | |")

@@ -43,3 +43,23 @@ def test_select_rules_without_refit_rows_have_no_refit_line():
     table = select_rules(rows)
     assert all("with_refit" not in rule for rule in table["rules"].values())
     assert "refit kept" not in markdown("select", {"pairs": rows, **table})
+
+
+def test_select_rules_report_the_held_out_agreement_rows():
+    """A row where the agreement test decides carries the default back-end's result (held-out agreement): it
+    replaces the rule's pick in ``with_holdout`` and the chosen column says so."""
+    rows = _rows()
+    rows.append({"kind": "synthetic", "pair": "c", "matches": 60, "matched": _fit(0.05, 0.030, 0.05, 0.4),
+                 "chamfer": _fit(0.03, 0.010, 0.20, 0.3),
+                 "holdout": {"EPE": 0.03, "AccR": 97.0, "chosen": "chamfer", "holdout": {"prefers_chamfer": True}}})
+    robust = preset("robust")
+    default = rule_label(robust.select_chamfer_ratio, robust.select_distortion_ratio, robust.select_agreement_ratio)
+    table = select_rules(rows)
+    rule = table["rules"][default]
+    assert rule["chosen"] == ["matched", "chamfer", "matched"]
+    assert rule["EPE"] == pytest.approx((0.02 + 0.010 + 0.05) / 3)
+    assert rule["with_holdout"]["EPE"] == pytest.approx((0.02 + 0.010 + 0.03) / 3)
+    assert rule["with_holdout"]["chamfer_kept"] == 1 and rule["with_holdout"]["tried"] == 1
+    text = markdown("select", {"pairs": rows, **table})
+    assert "| synthetic: c | 60 |" in text and "chamfer (held out) |" in text
+    assert "chamfer-only kept on 1 of 1" in text
