@@ -215,22 +215,19 @@ def select_table(folders: list, weights: Optional[str], log, testdata: Path, eve
                                       landmarks=landmarks, radius=radius)
                 row[label] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"], **signals,
                               "fallback": result.diagnostics.get("backend", {}).get("fallback")}
+            extra = None  # (row key, back-end run, selection detail) of the back-end's own step, where it runs
             if prefer_chamfer(row["matched"], row["chamfer"], *ratios):
-                # what the refit on the matches chamfer-only agrees with gives (ndp/backend.py), where it runs
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    result = refit_backend.register(pair, corr, seed=seed)
-                selection = result.diagnostics.get("backend", {}).get("selection") or {}
-                row["default"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
-                                  "chosen": selection.get("chosen"), "refit": selection.get("refit")}
+                extra = ("default", refit_backend, "refit")  # the refit on the matches chamfer-only agrees with
             elif robust.select_holdout and rule_tests(row["matched"], row["chamfer"], *ratios)["chamfer"]:
-                # the agreement test decides: the default back-end measures it on held-out matches (ndp/backend.py)
+                extra = ("holdout", default_backend, "holdout")  # the agreement test decides, on held-out matches
+            if extra is not None:
+                key, backend_run, detail = extra
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    result = default_backend.register(pair, corr, seed=seed)
+                    result = backend_run.register(pair, corr, seed=seed)
                 selection = result.diagnostics.get("backend", {}).get("selection") or {}
-                row["holdout"] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
-                                  "chosen": selection.get("chosen"), "holdout": selection.get("holdout")}
+                row[key] = {"EPE": result.metrics["EPE"], "AccR": result.metrics["AccR"],
+                            "chosen": selection.get("chosen"), detail: selection.get(detail)}
             rows.append(row)
             log(f"{kind} {name}: matched EPE {row['matched']['EPE']:.4f} m (distortion "
                 f"{row['matched']['distortion']:.3f}, agreement {row['matched']['agreement']}), chamfer-only "
