@@ -266,18 +266,19 @@ def select_rules(rows: list) -> dict:
             "AccR": float(np.mean([r[c]["AccR"] for r, c in zip(rows, chosen)])),
             "best_of_two": sum(r[c]["EPE"] <= min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r, c in zip(rows, chosen)),
         }
-    if any("default" in r for r in rows):  # the back-end with select_refit, where the rule kept chamfer-only
-        refits = [r["default"] if "default" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
-        rules[rule_label(*default)]["with_refit"] = {
-            "EPE": float(np.mean([f["EPE"] for f in refits])), "AccR": float(np.mean([f["AccR"] for f in refits])),
-            "refits_kept": sum(r["default"].get("chosen") == "refit" for r in rows if "default" in r),
-            "refits_tried": sum("default" in r for r in rows)}
-    if any("holdout" in r for r in rows):  # the default back-end, where the held-out agreement test decided
-        picks = [r["holdout"] if "holdout" in r else r[c] for r, c in zip(rows, rules[rule_label(*default)]["chosen"])]
-        rules[rule_label(*default)]["with_holdout"] = {
-            "EPE": float(np.mean([f["EPE"] for f in picks])), "AccR": float(np.mean([f["AccR"] for f in picks])),
-            "chamfer_kept": sum(r["holdout"].get("chosen") == "chamfer" for r in rows if "holdout" in r),
-            "tried": sum("holdout" in r for r in rows)}
+    # the back-end's own step where it ran: the opt-in refit where the rule kept chamfer-only (row "default"), the
+    # held-out agreement test where the agreement test decided (row "holdout"); its result replaces the rule's pick
+    rule = rules[rule_label(*default)]
+    steps = (("default", "with_refit", "refits_kept", "refits_tried", "refit"),
+             ("holdout", "with_holdout", "chamfer_kept", "tried", "chamfer"))
+    for key, line, kept_name, tried_name, kept_value in steps:
+        if not any(key in r for r in rows):
+            continue
+        picks = [r[key] if key in r else r[c] for r, c in zip(rows, rule["chosen"])]
+        rule[line] = {"EPE": float(np.mean([f["EPE"] for f in picks])),
+                      "AccR": float(np.mean([f["AccR"] for f in picks])),
+                      kept_name: sum(r[key].get("chosen") == kept_value for r in rows if key in r),
+                      tried_name: sum(key in r for r in rows)}
     means = {label: {"EPE": float(np.mean([r[label]["EPE"] for r in rows])),
                      "AccR": float(np.mean([r[label]["AccR"] for r in rows]))} for label in ("matched", "chamfer")}
     means["oracle"] = {"EPE": float(np.mean([min(r["matched"]["EPE"], r["chamfer"]["EPE"]) for r in rows]))}

@@ -106,26 +106,27 @@ class NDPBackend:
         ratios = (cfg.select_chamfer_ratio, cfg.select_distortion_ratio, cfg.select_agreement_ratio)
         m, c = signals["matched"], signals["chamfer"]
         use_chamfer = prefer_chamfer(m, c, *ratios)
+        tests = rule_tests(m, c, *ratios)
         holdout = None
         if (not use_chamfer and cfg.select_holdout and radius is not None and cfg.select_agreement_ratio is not None
-                and rule_tests(m, c, *ratios)["chamfer"]):
+                and tests["chamfer"]):
             # chamfer-only explains the data clearly better, but is more distorted and the matched fit agrees with
             # more of the matches: ask whether it still does on matches it was not fitted to
             holdout = self._holdout_agreement(src, tgt, landmarks, used_weights, chamfer, cfg, radius)
             use_chamfer = holdout["prefers_chamfer"]
         reason = None
-        if use_chamfer and holdout is not None:
-            reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} "
-                      f"against {m['chamfer']:.4g} m) and carries as many correspondences the matched fit did not see "
-                      f"to within {radius:.3g} m of their targets as a fit to the others does "
-                      f"({holdout['agreement']['chamfer']:.0%} of {holdout['held_out']}, against "
-                      f"{holdout['agreement']['half']:.0%})")
-        elif use_chamfer:
-            why = (f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})"
-                   if rule_tests(m, c, *ratios)["distortion"]
-                   else f"and keeps the matched fit's inliers ({c['agreement']:.0%} of the matches within "
-                        f"{radius:.3g} m, against {m['agreement']:.0%})" if c.get("agreement") is not None
-                   else "")
+        if use_chamfer:
+            if holdout is not None:
+                why = (f"and carries as many correspondences the matched fit did not see to within {radius:.3g} m of "
+                       f"their targets as a fit to the others does ({holdout['agreement']['chamfer']:.0%} of "
+                       f"{holdout['held_out']}, against {holdout['agreement']['half']:.0%})")
+            elif tests["distortion"]:
+                why = f"without more distortion ({c['distortion']:.3g} against {m['distortion']:.3g})"
+            elif c.get("agreement") is not None:
+                why = (f"and keeps the matched fit's inliers ({c['agreement']:.0%} of the matches within "
+                       f"{radius:.3g} m, against {m['agreement']:.0%})")
+            else:
+                why = ""
             reason = (f"chamfer: the chamfer-only fit explains the surfaces better (chamfer {c['chamfer']:.4g} "
                       f"against {m['chamfer']:.4g} m) {why}").rstrip()
         selection = {"chosen": "chamfer" if use_chamfer else "matched", "signals": signals, "reason": reason,

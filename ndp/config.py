@@ -128,9 +128,9 @@ class NDPConfig:
     measure the matched fit's agreement on correspondences it did not see: fit to every other used correspondence and
     count how many of the rest that fit carries to within the agreement radius, against chamfer-only on the same
     rest (select_agreement_ratio applies to these two, and chamfer-only must carry at least min_trusted_landmarks of
-    them; ndp/backend.py). A fit agrees with the matches it was fitted
-    to by construction, so its own agreement overstates how much the matches tell; needs at least
-    2 · max(min_trusted_landmarks, min_landmarks) used correspondences, otherwise the plain agreement test stays."""
+    them; ndp/backend.py). A fit agrees with the matches it was fitted to by construction, so its own agreement
+    overstates how much the matches tell; needs at least 2 · max(min_trusted_landmarks, min_landmarks) used
+    correspondences, otherwise the plain agreement test stays."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
