@@ -15,7 +15,9 @@ positions in the target), then for every f of ``FRACTIONS`` and every kind of er
   point: a consistent, on-surface error like a matcher that confuses two parts.
 
 Each contaminated set is registered by the methods of ``METHODS`` (the default pruner + back-end, no
-pruner, LNDP) and compared with ``--matcher none`` (chamfer-only NDP) on the same pair. Rows are cached
+pruner, LNDP) and compared with ``--matcher none`` (chamfer-only NDP) on the same pair. The **oracle pruner**
+(``ORACLE``) hands the default back-end exactly the matches that were not replaced: the best any pruner could do
+for that back-end, which says whether a failed check is the pruner's or the back-end's. Rows are cached
 in ``<cache>/rows.jsonl`` (``--cache``), so an interrupted run continues where it stopped.
 """
 
@@ -42,7 +44,8 @@ from nonrigid.types import Correspondences, PointCloudPair
 
 from .options import data_folders
 
-__all__ = ["FRACTIONS", "KINDS", "METHODS", "contaminate", "bench_contamination", "check_criteria"]
+__all__ = ["FRACTIONS", "KINDS", "METHODS", "ORACLE", "contaminate", "summarize", "check_criteria", "render",
+           "bench_contamination"]
 
 FRACTIONS = (0.0, 0.5, 0.8, 0.9, 0.95)
 KINDS = ("uniform", "structured")
@@ -54,8 +57,12 @@ METHODS = {
     "no_pruner": {"pruner": {"name": "none"}, "backend": {"name": "ndp"}},
     "lndp": {"pruner": {"name": "none"}, "backend": {"name": "ndp", "preset": "lndp"}},
 }
+ORACLE = "oracle"
+"""Row method of the oracle pruner: the ``no_pruner`` pipeline (the default back-end) on the right matches only."""
 METHOD_LABELS = {"default": "default (consistency pruner + ndp robust)", "no_pruner": "no pruner (ndp robust)",
-                 "lndp": "LNDP (no pruner, L2 landmarks)", "chamfer": "chamfer only (--matcher none)"}
+                 "lndp": "LNDP (no pruner, L2 landmarks)", ORACLE: "oracle pruner (right matches only, ndp robust)",
+                 "chamfer": "chamfer only (--matcher none)"}
+SUMMARY_METHODS = (*METHODS, ORACLE)
 
 
 def contaminate(pair: PointCloudPair, corr: Correspondences, fraction: float, kind: str,
@@ -142,6 +149,12 @@ def _pipelines(config: dict) -> dict:
     return out
 
 
+def _select(corr: Correspondences, keep: torch.Tensor) -> Correspondences:
+    """The matches of ``corr`` where ``keep`` (K,) is True."""
+    return Correspondences(corr.src_idx[keep], corr.tgt_idx[keep], corr.src_points[keep], corr.tgt_points[keep],
+                           corr.confidence[keep], {**corr.meta, "selected": int(keep.sum())})
+
+
 def _row_key(**parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
@@ -185,9 +198,12 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
         fractions = (0.0,) if kind == "clean" else FRACTIONS[1:]
         for fraction in fractions:
             gen = torch.Generator().manual_seed(pair_seed(f"{name}:{kind}:{fraction}", seed))
-            corr, _ = contaminate(pair, clean, fraction, "uniform" if kind == "clean" else kind, gen)
+            corr, wrong = contaminate(pair, clean, fraction, "uniform" if kind == "clean" else kind, gen)
             for method in METHODS:
                 cached(method, kind, fraction, lambda m=method, c=corr: _measure(pipelines[m], pair, c, seed))
+            if wrong.any():  # the oracle pruner: the same back-end on the matches that were not replaced
+                cached(ORACLE, kind, fraction, lambda c=corr, w=wrong: _measure(pipelines["no_pruner"], pair,
+                                                                                  _select(c, ~w), seed))
     return rows
 
 
@@ -206,7 +222,8 @@ def _mean(values: list[float]) -> Optional[float]:
 
 
 def summarize(rows: list[dict]) -> dict:
-    """{kind: {fraction: {method: {EPE, AccR, kept, fallbacks, pairs}}}} plus {"chamfer": {...}}; means over pairs."""
+    """{kind: {fraction: {method: {EPE, AccR, kept, fallbacks, pairs}}}} plus {"chamfer": {...}}; means over pairs.
+    Methods: ``SUMMARY_METHODS`` (the oracle pruner has no rows at f = 0, where nothing was replaced)."""
     out: dict = {"chamfer": {}}
     chamfer = [r for r in rows if r["method"] == "chamfer"]
     out["chamfer"] = {"EPE": _mean([r["EPE"] for r in chamfer]), "AccR": _mean([r["AccR"] for r in chamfer]),
@@ -216,7 +233,7 @@ def summarize(rows: list[dict]) -> dict:
         for fraction in FRACTIONS:
             source_kind = "clean" if fraction == 0 else kind
             cell = {}
-            for method in METHODS:
+            for method in SUMMARY_METHODS:
                 sel = [r for r in rows if r["method"] == method and r["kind"] == source_kind
                        and r["fraction"] == fraction]
                 cell[method] = {"EPE": _mean([r["EPE"] for r in sel]), "AccR": _mean([r["AccR"] for r in sel]),
@@ -227,28 +244,31 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def check_criteria(summary: dict) -> list[dict]:
-    """The acceptance checks of the contamination benchmark on one set's summary: a list of {check, value, limit, ok}."""
+    """The acceptance checks of the contamination benchmark on one set's summary: a list of {check, value, limit, ok,
+    oracle}; ``oracle``: the oracle pruner's EPE in the same cell (None at f = 0 or without its rows), which is not
+    part of the check."""
     checks = []
     chamfer = summary["chamfer"]["EPE"]
     f0 = summary["uniform"]["0"]
+
+    def check(name: str, value: float, limit: float, oracle=None) -> None:
+        checks.append({"check": name, "value": value, "limit": limit, "ok": value <= limit, "oracle": oracle})
+
     if f0["default"]["EPE"] is not None and f0["lndp"]["EPE"] is not None:
-        checks.append({"check": "f=0: default EPE <= 1.5 x LNDP", "value": f0["default"]["EPE"],
-                       "limit": 1.5 * f0["lndp"]["EPE"], "ok": f0["default"]["EPE"] <= 1.5 * f0["lndp"]["EPE"]})
+        check("f=0: default EPE <= 1.5 x LNDP", f0["default"]["EPE"], 1.5 * f0["lndp"]["EPE"])
     for kind in KINDS:
         for fraction in FRACTIONS[1:]:
-            epe = summary[kind][f"{fraction:g}"]["default"]["EPE"]
+            cell = summary[kind][f"{fraction:g}"]
+            epe, oracle = cell["default"]["EPE"], cell.get(ORACLE, {}).get("EPE")
             if epe is None or chamfer is None:
                 continue
             if fraction <= 0.9:
-                checks.append({"check": f"{kind} f={fraction:g}: default EPE <= chamfer-only", "value": epe,
-                               "limit": chamfer, "ok": epe <= chamfer})
+                check(f"{kind} f={fraction:g}: default EPE <= chamfer-only", epe, chamfer, oracle)
             if fraction == 0.8:
-                limit = max(0.5 * chamfer, 1.5 * f0["default"]["EPE"])
-                checks.append({"check": f"{kind} f=0.8: default EPE <= max(chamfer/2, 1.5 x its f=0 EPE)",
-                               "value": epe, "limit": limit, "ok": epe <= limit})
+                check(f"{kind} f=0.8: default EPE <= max(chamfer/2, 1.5 x its f=0 EPE)", epe,
+                      max(0.5 * chamfer, 1.5 * f0["default"]["EPE"]), oracle)
             if fraction == 0.95:
-                checks.append({"check": f"{kind} f=0.95: default EPE <= 1.1 x chamfer-only", "value": epe,
-                               "limit": 1.1 * chamfer, "ok": epe <= 1.1 * chamfer})
+                check(f"{kind} f=0.95: default EPE <= 1.1 x chamfer-only", epe, 1.1 * chamfer, oracle)
     return checks
 
 
@@ -261,12 +281,12 @@ def _plot(results: dict, path: Path) -> None:
 
     names = list(results["sets"])
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 4), squeeze=False)
-    colors = {"default": "tab:green", "no_pruner": "tab:orange", "lndp": "tab:red"}
+    colors = {"default": "tab:green", "no_pruner": "tab:orange", "lndp": "tab:red", ORACLE: "tab:blue"}
     for ax, name in zip(axes[0], names):
         summary = results["sets"][name]["summary"]
         for kind, style in (("uniform", "-"), ("structured", "--")):
             for method, color in colors.items():
-                ys = [summary[kind][f"{f:g}"][method]["EPE"] for f in FRACTIONS]
+                ys = [summary[kind][f"{f:g}"].get(method, {}).get("EPE") for f in FRACTIONS]
                 ax.plot(FRACTIONS, [np.nan if y is None else y * 1000 for y in ys], style, color=color, marker="o",
                         label=f"{METHOD_LABELS[method]}, {kind}")
         chamfer = summary["chamfer"]["EPE"]
@@ -296,7 +316,9 @@ def render(results: dict) -> str:
              "by wrong targets: **uniform** (a target point drawn uniformly) or **structured** (the f·K matches "
              f"nearest one source point, all shifted by {SHIFT:g} x the source's extent and snapped to the target "
              "cloud). EPE in mm and AccR in %, means over pairs; *kept*: matches the pruner kept (of "
-             f"{NUM_MATCHES}); *fb*: pairs where the back-end fell back to chamfer-only.", "",
+             f"{NUM_MATCHES}); *fb*: pairs where the back-end fell back to chamfer-only; *oracle pruner*: the default "
+             "back-end given exactly the matches that were not replaced (no pruner), the best any pruner could "
+             "hand it.", "",
              "Nothing here chose a setting: the pruner and back-end defaults were chosen on the synthetic "
              "validation split (docs/PRUNING.md).", ""]
     for name, section in results["sets"].items():
@@ -306,20 +328,25 @@ def render(results: dict) -> str:
                   f"({info.get('split')}, {info.get('root')}).", "",
                   f"Chamfer-only NDP (`--matcher none`): EPE {_fmt(summary['chamfer']['EPE'], 1000)} mm, "
                   f"AccR {_fmt(summary['chamfer']['AccR'])} %.", "",
-                  "| error | f | default EPE | AccR | kept | fb | no pruner EPE | AccR | LNDP EPE | AccR |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| error | f | default EPE | AccR | kept | fb | oracle pruner EPE | AccR | no pruner EPE | AccR "
+                  "| LNDP EPE | AccR |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for kind in KINDS:
             for fraction in FRACTIONS:
                 cell = summary[kind][f"{fraction:g}"]
                 d, n, lnd = cell["default"], cell["no_pruner"], cell["lndp"]
+                o = cell.get(ORACLE, {})
                 label = "clean" if fraction == 0 else kind
                 lines.append(f"| {label} | {fraction:g} | {_fmt(d['EPE'], 1000)} | {_fmt(d['AccR'])} | "
-                             f"{_fmt(d['kept'], digits=0)} | {d['fallbacks']} | {_fmt(n['EPE'], 1000)} | "
+                             f"{_fmt(d['kept'], digits=0)} | {d['fallbacks']} | {_fmt(o.get('EPE'), 1000)} | "
+                             f"{_fmt(o.get('AccR'))} | {_fmt(n['EPE'], 1000)} | "
                              f"{_fmt(n['AccR'])} | {_fmt(lnd['EPE'], 1000)} | {_fmt(lnd['AccR'])} |")
         lines += ["", "Checks (acceptance criteria):", ""]
         for check in section["checks"]:
             mark = "pass" if check["ok"] else "**FAIL**"
-            lines.append(f"- {mark}: {check['check']} ({check['value'] * 1000:.1f} mm vs {check['limit'] * 1000:.1f} mm)")
+            oracle = "" if check.get("oracle") is None else f"; oracle pruner {check['oracle'] * 1000:.1f} mm"
+            lines.append(f"- {mark}: {check['check']} ({check['value'] * 1000:.1f} mm vs {check['limit'] * 1000:.1f} mm"
+                         f"{oracle})")
         lines.append("")
     return "\n".join(lines) + "\n"
 
