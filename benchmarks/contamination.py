@@ -149,12 +149,6 @@ def _pipelines(config: dict) -> dict:
     return out
 
 
-def _select(corr: Correspondences, keep: torch.Tensor) -> Correspondences:
-    """The matches of ``corr`` where ``keep`` (K,) is True."""
-    return Correspondences(corr.src_idx[keep], corr.tgt_idx[keep], corr.src_points[keep], corr.tgt_points[keep],
-                           corr.confidence[keep], {**corr.meta, "selected": int(keep.sum())})
-
-
 def _row_key(**parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
 
@@ -202,8 +196,8 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
             for method in METHODS:
                 cached(method, kind, fraction, lambda m=method, c=corr: _measure(pipelines[m], pair, c, seed))
             if wrong.any():  # the oracle pruner: the same back-end on the matches that were not replaced
-                cached(ORACLE, kind, fraction, lambda c=corr, w=wrong: _measure(pipelines["no_pruner"], pair,
-                                                                                  _select(c, ~w), seed))
+                right = corr.select(~wrong)
+                cached(ORACLE, kind, fraction, lambda c=right: _measure(pipelines["no_pruner"], pair, c, seed))
     return rows
 
 

@@ -2,7 +2,7 @@
 
 import torch
 
-from benchmarks.contamination import (FRACTIONS, KINDS, METHODS, NUM_MATCHES, ORACLE, SHIFT, _select, check_criteria,
+from benchmarks.contamination import (FRACTIONS, KINDS, METHODS, NUM_MATCHES, ORACLE, SHIFT, check_criteria,
                                       contaminate, render, summarize)
 from nonrigid.pruners import cloud_extent
 from nonrigid.types import Correspondences, PointCloudPair
@@ -73,15 +73,6 @@ def test_no_contamination_at_f_zero_and_a_clear_error_for_an_unknown_kind():
         assert "sideways" in str(err)
     else:
         raise AssertionError("an unknown kind must raise")
-
-
-def test_select_keeps_exactly_the_marked_matches():
-    pair, corr = _pair_and_matches(50)
-    keep = torch.arange(50) % 3 == 0
-    out = _select(corr, keep)
-    assert len(out) == int(keep.sum())
-    assert torch.equal(out.src_idx, corr.src_idx[keep]) and torch.equal(out.tgt_points, corr.tgt_points[keep])
-    assert out.meta["selected"] == int(keep.sum()) and out.meta["matcher"] == "gt"
 
 
 def _rows(default_epe: dict, oracle_epe: dict, chamfer: float = 0.02) -> list:
