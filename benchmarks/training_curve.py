@@ -98,6 +98,24 @@ def add_run(curve: dict, run: Path) -> int:
     return added
 
 
+def _branches(points: list, x: str) -> list:
+    """One polyline per run, in the order the runs entered the curve: its own points by ``x``, preceded by the
+    point it branched from (the last point of an earlier run below its first ``x``: a run continued from shipped
+    weights starts where those weights were validated, not at the end of a later run on the same axis)."""
+    runs: dict = {}
+    for p in points:
+        runs.setdefault(str(p.get("run")), []).append(p)
+    drawn: list = []
+    lines = []
+    for run_points in runs.values():
+        run_points = sorted(run_points, key=lambda p: (p[x], p.get("step") or 0))
+        before = [p for p in drawn if p[x] < run_points[0][x]]
+        anchor = [max(before, key=lambda p: (p[x], p.get("step") or 0))] if before else []
+        lines.append(anchor + run_points)
+        drawn += run_points
+    return lines
+
+
 def plot_curve(curve: dict, path: Path, x: str = "cpu_hours") -> None:
     """IR, NFMR and IR + NFMR against ``x`` (module docstring)."""
     import matplotlib
@@ -108,11 +126,10 @@ def plot_curve(curve: dict, path: Path, x: str = "cpu_hours") -> None:
     points = [p for p in curve["points"] if p.get(x) is not None]
     points.sort(key=lambda p: (p[x], p.get("step") or 0))
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    for key, style in (("score", "-"), ("IR", "--"), ("NFMR", ":")):
-        sel = [p for p in points if p.get(key) is not None]
-        if sel:
-            ax.plot([p[x] for p in sel], [p[key] for p in sel], style, marker="o", markersize=3,
-                    label="IR + NFMR" if key == "score" else key)
+    for key, style, color in (("score", "-", "tab:blue"), ("IR", "--", "tab:orange"), ("NFMR", ":", "tab:green")):
+        for i, line in enumerate(_branches([p for p in points if p.get(key) is not None], x)):
+            ax.plot([p[x] for p in line], [p[key] for p in line], style, color=color, marker="o", markersize=3,
+                    label=(("IR + NFMR" if key == "score" else key) if i == 0 else None))
     for p in points:
         if str(p.get("run", "")).startswith("weights "):
             ax.annotate(p["run"][len("weights "):], (p[x], p.get("score") or 0), fontsize=7,

@@ -126,3 +126,18 @@ def test_training_curve_appends_each_row_once_and_plots(first_run, tmp_path):
     assert [p["step"] for p in points] == [4, 2, 4]  # the start point (the weights' record), then the run's rows
     assert points[0]["hours_recorded"] and points[1]["cpu_hours"] > 0
     assert png.stat().st_size > 1000
+
+
+def test_curve_branches_start_where_the_weights_they_continue_were_validated():
+    """Two runs continued from the same weights (cumulative hours overlap): each is its own polyline, the later one
+    anchored at the last earlier point below its first hour, not joined to the end of the other branch."""
+    from benchmarks.training_curve import _branches
+
+    def point(run, hours, score):
+        return {"run": run, "cpu_hours": hours, "score": score, "step": int(hours * 100)}
+
+    start = point("weights w.pt", 0.0, 50.0)
+    a = [point("runs/a", h, s) for h, s in ((1.0, 60.0), (2.0, 70.0), (3.0, 65.0))]
+    b = [point("runs/b", h, s) for h, s in ((2.5, 72.0), (3.5, 75.0))]
+    lines = _branches([start, *a, *b], "cpu_hours")
+    assert [[p["cpu_hours"] for p in line] for line in lines] == [[0.0], [0.0, 1.0, 2.0, 3.0], [2.0, 2.5, 3.5]]

@@ -41,7 +41,8 @@ def test_demo_loads_the_shipped_weights_named_by_the_model_card(demo_run):
 
 def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     """The back-end fitted with the matches (an untrained matcher's matches fall back before any choice) and
-    then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals."""
+    then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals; where
+    the rule's agreement test decided, the held-out test (``selection.holdout``) had the last word."""
     from ndp.config import preset
     from ndp.select import prefer_chamfer
 
@@ -51,6 +52,10 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     signals = selection["signals"]
     chose_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], selection["chamfer_ratio"],
                                    selection["distortion_ratio"], selection["agreement_ratio"])
+    holdout = selection.get("holdout")
+    if holdout is not None:  # asked only where the rule kept the matched fit on the agreement test
+        assert not chose_chamfer
+        chose_chamfer = holdout["prefers_chamfer"]
     assert selection["chosen"] == ("chamfer" if chose_chamfer else "matched")
     if chose_chamfer:
         assert backend["fallback"].startswith("chamfer: the chamfer-only fit explains the surfaces better")
