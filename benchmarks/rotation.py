@@ -50,8 +50,11 @@ def _axis_angle(axis: np.ndarray, degrees: float) -> np.ndarray:
     return np.eye(3) + math.sin(th) * k + (1.0 - math.cos(th)) * (k @ k)
 
 
-def _rotation_angle_deg(rot: np.ndarray) -> float:
-    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(rot)) - 1.0) / 2.0))))
+def _rotation_angle_deg(rot: np.ndarray):
+    """Rotation angle in degrees of a (3, 3) rotation matrix (a float), or of each of a stack (..., 3, 3)."""
+    rot = np.asarray(rot, dtype=np.float64)
+    angle = np.degrees(np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(angle) if angle.ndim == 0 else angle
 
 
 def view_at_angle(pair, axis: np.ndarray, degrees: float):

@@ -34,7 +34,7 @@ from typing import Optional
 
 import torch
 
-__all__ = ["SCORES", "cube_rotations", "rotation_angle_deg", "pick", "summarise", "evaluate", "main"]
+__all__ = ["SCORES", "cube_rotations", "pick", "summarise", "evaluate", "main"]
 
 SCORES = ("sum_confidence", "mean_confidence", "matches", "consistent", "consistent_confidence")
 ANGLES = (0, 60, 90, 120, 180)
@@ -51,12 +51,6 @@ def cube_rotations(dtype: torch.dtype = torch.float64) -> torch.Tensor:
             if torch.det(mat) > 0:
                 out.append(mat)
     return torch.stack(out).to(dtype)
-
-
-def rotation_angle_deg(rot: torch.Tensor) -> torch.Tensor:
-    """Rotation angle(s) in degrees of (..., 3, 3) rotation matrices."""
-    trace = rot.diagonal(dim1=-2, dim2=-1).sum(-1)
-    return torch.rad2deg(torch.arccos(((trace - 1.0) / 2.0).clamp(-1.0, 1.0)))
 
 
 def pick(hypotheses: list, key: str) -> dict:
@@ -105,7 +99,7 @@ def evaluate(folders: list, pairs: int = 6, angles=ANGLES, seed: int = 0, quiet:
     from nonrigid.pruners import ConsistencyPruner
     from nonrigid.types import PointCloudPair
 
-    from .rotation import _axes, _val_pairs, view_at_angle
+    from .rotation import _axes, _rotation_angle_deg, _val_pairs, view_at_angle
 
     torch.set_num_threads(1)
     matcher = DiffPCRMatcher({}, device=torch.device("cpu"), seed=seed)
@@ -138,7 +132,7 @@ def evaluate(folders: list, pairs: int = 6, angles=ANGLES, seed: int = 0, quiet:
                              "sum_confidence": float(corr.confidence.sum()),
                              "mean_confidence": float(corr.confidence.mean()) if len(corr) else 0.0,
                              "consistent": len(kept), "consistent_confidence": float(kept.confidence.sum()),
-                             "residual_deg": float(rotation_angle_deg(truth @ rot.T))})
+                             "residual_deg": _rotation_angle_deg((truth @ rot.T).numpy())})
             cases.append({"pair": turned.name, "angle_deg": float(degrees), "axis": [float(x) for x in axis],
                           "seconds": time.perf_counter() - t0, "hypotheses": rows})
             if not quiet:

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from benchmarks.rotation import _axis_angle
-from benchmarks.rotation_search import SCORES, cube_rotations, markdown, pick, rotation_angle_deg, summarise
+from benchmarks.rotation import _axis_angle, _rotation_angle_deg
+from benchmarks.rotation_search import SCORES, cube_rotations, markdown, pick, summarise
 
 
 def test_cube_rotations_are_the_24_element_group_identity_first():
@@ -26,14 +26,14 @@ def test_every_rotation_is_within_about_63_degrees_of_a_cube_rotation():
     q, r = torch.linalg.qr(torch.randn(3000, 3, 3, generator=gen, dtype=torch.float64))
     q = q * torch.sign(r.diagonal(dim1=-2, dim2=-1))[:, None, :]
     q = q * torch.det(q)[:, None, None]
-    nearest = rotation_angle_deg(q[:, None].transpose(-1, -2) @ cube_rotations()[None]).min(dim=1).values
+    nearest = _rotation_angle_deg((q[:, None].transpose(-1, -2) @ cube_rotations()[None]).numpy()).min(axis=1)
     assert 50.0 < float(nearest.max()) <= 63.0
 
 
 @pytest.mark.parametrize("degrees", [0.0, 30.0, 90.0, 179.0])
 def test_rotation_angle_is_the_axis_angle(degrees):
-    rot = torch.from_numpy(_axis_angle([0.3, -0.5, 0.8], degrees))
-    assert math.isclose(float(rotation_angle_deg(rot)), degrees, abs_tol=1e-6)
+    angle = _rotation_angle_deg(_axis_angle([0.3, -0.5, 0.8], degrees))
+    assert isinstance(angle, float) and math.isclose(angle, degrees, abs_tol=1e-6)
 
 
 def _row(index, ir, residual, **scores):
