@@ -15,6 +15,12 @@ the ``diffpcr`` / ``oneshot`` matchers like any checkpoint.
 applied, i.e. as it would be shipped) scores a higher validation IR + NFMR than the file there, both measured
 now by ``diffpcr.train.validate`` on the same ``--val-data`` pairs, reverse steps, seed and eval settings (the
 defaults of ``nonrigid eval``); a missing OUT counts as beaten. The provenance then records both scores.
+
+``--pipeline-pairs N`` (and ``--pipeline-extra FILE.npz``, repeatable) adds a second test: the whole default
+pipeline (``diffpcr`` + the default pruner and back-end, as ``nonrigid eval`` runs it) on N of those validation
+pairs (evenly spaced) and the extra pairs, with each file. The candidate must also reach a mean EPE no higher
+than the file at OUT. Better matches do not always make a better registration: a candidate of session 25
+validated at IR + NFMR 95.2 against 92.9 and made the cactus views of the results page worse (docs/DIFFPCR.md).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from nonrigid.fsutil import file_sha256
 
 from .model import DiffPCR, load_checkpoint, save_checkpoint
 
-__all__ = ["sha256", "export_weights", "export_if_better", "main"]
+__all__ = ["sha256", "export_weights", "export_if_better", "pipeline_pairs", "pipeline_scores", "main"]
 
 _PROVENANCE_KEYS = ("epoch", "step", "data")
 
@@ -104,13 +110,65 @@ def _as_shipped(checkpoint: str | Path, overrides: list) -> DiffPCR:
     return model.eval()
 
 
+def pipeline_pairs(root: str | Path, count: int, extra: Optional[list] = None) -> list:
+    """The pairs of the pipeline test: ``count`` of the ``.npz`` pairs under ``root`` (sorted by path, evenly spaced,
+    the first included), then the ``extra`` files. Raises InputError naming a missing or non-.npz extra file."""
+    from nonrigid.errors import InputError
+
+    found = sorted(Path(root).rglob("*.npz"))
+    count = min(max(0, int(count)), len(found))
+    chosen = [found[(i * len(found)) // count] for i in range(count)] if count else []
+    for item in extra or []:
+        if Path(item).suffix.lower() != ".npz" or not Path(item).is_file():
+            raise InputError(item, "--pipeline-extra needs an existing 4DMatch-format .npz pair with ground truth")
+        chosen.append(Path(item))
+    return chosen
+
+
+def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str = "cpu") -> dict:
+    """The default pipeline with the ``diffpcr`` matcher on ``weights``, as ``nonrigid eval`` runs each pair (its
+    per-pair seed, no mesh refinement): {"pairs": [{"pair", "EPE", "AccR", "kept_fit"}], "EPE", "AccR"} (means).
+
+    Raises InputError naming a pair without ground-truth flow."""
+    import copy
+    import warnings
+
+    from nonrigid.errors import InputError
+    from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
+
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    cfg.update(seed=int(seed), device=device)
+    cfg["matcher"] = {"name": "diffpcr", "weights": str(weights)}
+    cfg["refine"] = {"name": "none"}
+    pipe = Pipeline(cfg)
+    rows = []
+    for path in pairs:
+        pair = pipe.load(pair=path)
+        if not pair.has_gt:
+            raise InputError(path, "no ground-truth flow: the pipeline test needs pairs with ground truth")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = pipe.run(pair, seed=pair_run_seed(pair.name, int(seed)))
+        backend = result.diagnostics.get("backend") or {}
+        selection = backend.get("selection") or {}
+        kept = selection.get("chosen") or ("fallback" if backend.get("fallback") else "matched")
+        rows.append({"pair": str(path), "EPE": float(result.metrics["EPE"]), "AccR": float(result.metrics["AccR"]),
+                     "kept_fit": kept})
+    count = max(1, len(rows))
+    return {"pairs": rows, "EPE": sum(r["EPE"] for r in rows) / count, "AccR": sum(r["AccR"] for r in rows) / count}
+
+
 def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Path, overrides: Optional[list] = None,
-                     val_steps: int = 5, val_limit: Optional[int] = None, seed: int = 0) -> dict:
+                     val_steps: int = 5, val_limit: Optional[int] = None, seed: int = 0, pipeline_count: int = 0,
+                     pipeline_extra: Optional[list] = None) -> dict:
     """Export ``checkpoint`` to ``out`` only when it validates better than the weights already at ``out``.
 
     Both are scored now by ``diffpcr.train.validate`` (IR + NFMR, %) on the ``val`` split of ``val_data`` (or the
-    folder itself), ``val_steps`` reverse steps, ``seed``, the pipeline's default eval settings. Returns
-    {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "provenance" (when written)}.
+    folder itself), ``val_steps`` reverse steps, ``seed``, the pipeline's default eval settings. With
+    ``pipeline_count`` > 0 or ``pipeline_extra`` files, both are also run through the whole default pipeline on
+    :func:`pipeline_pairs` (:func:`pipeline_scores`), and the candidate's mean EPE must not exceed the current
+    file's. Returns {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline"
+    (None without that test), "provenance" (when written)}.
     """
     from nonrigid.errors import InputError
     from nonrigid.pipeline import EvalConfig
@@ -133,16 +191,31 @@ def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Pa
             metrics = validate(model, dataset, val_steps, seed, one, val_limit, EvalConfig())
         return {**metrics, "score": metrics["IR"] + metrics["NFMR"]}
 
+    pairs = pipeline_pairs(root, pipeline_count, pipeline_extra) if (pipeline_count or pipeline_extra) else []
     cand = score(candidate)
     current = None
     if Path(out).exists():
         current = {**score(_as_shipped(out, [])), "sha256": sha256(out)}
-    result = {"written": current is None or cand["score"] > current["score"], "candidate": cand,
-              "current": current, "val_data": str(root)}
+    better = current is None or cand["score"] > current["score"]
+    pipeline = None
+    if pairs and better and current is not None:  # only a candidate that validates better is worth the fits
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="diffpcr-export-") as scratch:
+            shipped_as = Path(scratch) / "candidate.pt"
+            export_weights(checkpoint, shipped_as, overrides)
+            pipeline = {"candidate": pipeline_scores(shipped_as, pairs, seed), "current": pipeline_scores(out, pairs,
+                                                                                                             seed)}
+        pipeline["passed"] = pipeline["candidate"]["EPE"] <= pipeline["current"]["EPE"]
+        better = pipeline["passed"]
+    result = {"written": better, "candidate": cand, "current": current, "val_data": str(root), "pipeline": pipeline}
     if result["written"]:
         comparison = {"val_data": str(root), "val_steps": int(val_steps), "val_limit": val_limit, "seed": int(seed),
                       "score": cand["score"], "replaced_score": None if current is None else current["score"],
                       "replaced_sha256": None if current is None else current["sha256"]}
+        if pipeline is not None:
+            comparison["pipeline"] = {"pairs": [r["pair"] for r in pipeline["candidate"]["pairs"]],
+                                      "EPE": pipeline["candidate"]["EPE"], "replaced_EPE": pipeline["current"]["EPE"]}
         result["provenance"] = export_weights(checkpoint, out, overrides, comparison=comparison)
     return result
 
@@ -158,6 +231,11 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("--val-data", default=None, help="validation pairs of --only-if-better (DIR/val or DIR)")
     parser.add_argument("--val-steps", type=int, default=5, help="reverse steps of that validation (default 5)")
     parser.add_argument("--val-limit", type=int, default=None, help="at most this many validation pairs")
+    parser.add_argument("--pipeline-pairs", type=int, default=0, metavar="N",
+                        help="--only-if-better also runs the default pipeline on N of the validation pairs with both "
+                             "files; the candidate's mean EPE must not be higher (default 0: off)")
+    parser.add_argument("--pipeline-extra", action="append", default=[], metavar="PAIR.npz",
+                        help="another validation pair (with ground truth) for that pipeline test; repeatable")
     args = parser.parse_args(argv)
     from nonrigid.errors import InputError
 
@@ -166,11 +244,16 @@ def main(argv: Optional[list] = None) -> int:
             if not args.val_data:
                 raise InputError("--only-if-better", "needs --val-data: both files are validated on the same pairs")
             result = export_if_better(args.checkpoint, args.out, args.val_data, args.overrides, args.val_steps,
-                                      args.val_limit)
+                                      args.val_limit, pipeline_count=args.pipeline_pairs,
+                                      pipeline_extra=args.pipeline_extra)
             cur = result["current"]
             line = (f"candidate IR + NFMR {result['candidate']['score']:.1f} vs "
                     + ("no file" if cur is None else f"{cur['score']:.1f} of {args.out}")
                     + f" ({result['candidate']['pairs']} pairs of {result['val_data']})")
+            if result["pipeline"] is not None:
+                p = result["pipeline"]
+                line += (f"; pipeline EPE {p['candidate']['EPE']:.4f} vs {p['current']['EPE']:.4f} m "
+                         f"({len(p['candidate']['pairs'])} pairs)")
             if not result["written"]:
                 print(f"kept {args.out}: {line}")
                 return 0

@@ -29,6 +29,9 @@
 #   CURVE    the learning-curve JSON appended to (default diffpcr/weights/diffpcr_small_curve.json; its .png beside)
 #   WEIGHTS_OUT  the file EXPORT=1 replaces (default diffpcr/weights/diffpcr_small.pt)
 #   EXPORT   1: replace diffpcr/weights/diffpcr_small.pt when RUN/best.pt validates better (default 0)
+#   PIPELINE_PAIRS  the export's second test: the default pipeline on this many validation pairs with both files,
+#            the candidate's mean EPE must not be higher (default 12; 0: IR + NFMR alone decide)
+#   PIPELINE_EXTRA  more validation pairs (.npz with ground truth, space-separated) for that test, e.g. cactus views
 set -euo pipefail
 
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -111,6 +114,9 @@ fi
 x=wall_hours; [ "$DEVICE" = "cpu" ] && x=cpu_hours
 python -m benchmarks.training_curve "${curve[@]}" "$RUN" --x "$x"
 if [ "$EXPORT" = "1" ]; then
+  extra=()
+  for f in ${PIPELINE_EXTRA:-}; do extra+=(--pipeline-extra "$f"); done
   python -m diffpcr.export "$RUN/best.pt" "$WEIGHTS_OUT" --set sampler.init=backbone \
-    --only-if-better --val-data "$DATA/mix" ${VAL_LIMIT:+--val-limit "$VAL_LIMIT"}
+    --only-if-better --val-data "$DATA/mix" ${VAL_LIMIT:+--val-limit "$VAL_LIMIT"} \
+    --pipeline-pairs "${PIPELINE_PAIRS:-12}" "${extra[@]}"
 fi

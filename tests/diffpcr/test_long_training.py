@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -141,3 +142,66 @@ def test_curve_branches_start_where_the_weights_they_continue_were_validated():
     b = [point("runs/b", h, s) for h, s in ((2.5, 72.0), (3.5, 75.0))]
     lines = _branches([start, *a, *b], "cpu_hours")
     assert [[p["cpu_hours"] for p in line] for line in lines] == [[0.0], [0.0, 1.0, 2.0, 3.0], [2.0, 2.5, 3.5]]
+
+
+def test_pipeline_pairs_are_evenly_spaced_and_extras_checked(tmp_path):
+    from diffpcr.export import pipeline_pairs
+
+    for i in range(10):
+        (tmp_path / "val" / f"s{i % 2}").mkdir(parents=True, exist_ok=True)
+        (tmp_path / "val" / f"s{i % 2}" / f"p{i}.npz").write_bytes(b"")
+    found = sorted((tmp_path / "val").rglob("*.npz"))
+    assert pipeline_pairs(tmp_path / "val", 3) == [found[0], found[3], found[6]]
+    assert pipeline_pairs(tmp_path / "val", 50) == found  # at most every pair, once
+    assert pipeline_pairs(tmp_path / "val", 0, [found[1]]) == [found[1]]
+    with pytest.raises(InputError, match="missing.npz"):
+        pipeline_pairs(tmp_path / "val", 1, [tmp_path / "missing.npz"])
+
+
+def test_export_pipeline_test_can_veto_a_better_validating_candidate(data, first_run, tmp_path, monkeypatch):
+    """The candidate validates better on IR + NFMR (stubbed), but its pipeline EPE decides: higher than the current
+    file's, the file stays; lower, it is replaced, and the provenance records both EPEs."""
+    import diffpcr.export as export
+    import diffpcr.train as train_module
+
+    out = tmp_path / "shipped.pt"
+    export_weights(first_run / "weights.pt", out)
+    digest = sha256(out)
+    scores = iter([60.0, 40.0, 60.0, 40.0])  # candidate, then current, per call of export_if_better
+    monkeypatch.setattr(train_module, "validate", lambda *a, **k: {"IR": next(scores), "NFMR": 0.0, "pairs": 1})
+    epe = {}
+
+    def fake_scores(weights, pairs, seed=0, device="cpu"):
+        value = epe["current"] if Path(weights) == out else epe["candidate"]
+        return {"pairs": [{"pair": str(p), "EPE": value, "AccR": 0.0, "kept_fit": "matched"} for p in pairs],
+                "EPE": value, "AccR": 0.0}
+
+    monkeypatch.setattr(export, "pipeline_scores", fake_scores)
+    epe.update(candidate=0.2, current=0.1)
+    vetoed = export_if_better(first_run / "last.pt", out, data, val_steps=1, pipeline_count=1)
+    assert not vetoed["written"] and not vetoed["pipeline"]["passed"] and sha256(out) == digest
+    epe.update(candidate=0.05, current=0.1)
+    passed = export_if_better(first_run / "last.pt", out, data, val_steps=1, pipeline_count=1)
+    assert passed["written"] and passed["pipeline"]["passed"] and sha256(out) != digest
+    record = load_checkpoint(out).payload["provenance"]["comparison"]["pipeline"]
+    assert record["EPE"] == 0.05 and record["replaced_EPE"] == 0.1 and len(record["pairs"]) == 1
+
+
+def test_pipeline_scores_run_the_default_pipeline_like_eval(data, first_run):
+    """One real pair through the default pipeline with tiny weights: the row is what Pipeline.run gives for the pair
+    with eval's per-pair seed."""
+    import copy
+
+    from diffpcr.export import pipeline_pairs, pipeline_scores
+    from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
+
+    pairs = pipeline_pairs(data / "val", 1)
+    got = pipeline_scores(first_run / "weights.pt", pairs)
+    cfg = copy.deepcopy(DEFAULT_CONFIG)
+    cfg["matcher"] = {"name": "diffpcr", "weights": str(first_run / "weights.pt")}
+    cfg["refine"] = {"name": "none"}
+    pipe = Pipeline(cfg)
+    pair = pipe.load(pair=pairs[0])
+    want = pipe.run(pair, seed=pair_run_seed(pair.name, 0)).metrics["EPE"]
+    assert math.isfinite(got["EPE"]) and got["EPE"] == pytest.approx(want, rel=1e-6)
+    assert got["pairs"][0]["kept_fit"] in ("matched", "chamfer", "fallback", "refit")
