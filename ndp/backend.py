@@ -43,6 +43,14 @@ def _only_user_landmarks(correspondences: Optional[Correspondences]) -> bool:
     return int(correspondences.meta.get("landmarks", 0) or 0) == len(correspondences)
 
 
+def _void_holdout(holdout: dict, cfg: NDPConfig) -> bool:
+    """True when ``select_void_distortion_ratio`` is set and the held-out test ran without evidence either way: neither
+    the fit to half the correspondences nor chamfer-only carries ``min_trusted_landmarks`` of the held-out ones."""
+    return (cfg.select_void_distortion_ratio is not None and bool(holdout.get("held_out"))
+            and holdout.get("half_carries", 0) < cfg.min_trusted_landmarks
+            and holdout.get("chamfer_carries", 0) < cfg.min_trusted_landmarks)
+
+
 class NDPBackend:
     """Back-end ``ndp``: ``fit(pair, correspondences | None) -> NeuralDeformationPyramid``.
 
@@ -114,9 +122,19 @@ class NDPBackend:
             # more of the matches: ask whether it still does on matches it was not fitted to
             holdout = self._holdout_agreement(src, tgt, landmarks, used_weights, chamfer, cfg, radius)
             use_chamfer = holdout["prefers_chamfer"]
+            if not use_chamfer and _void_holdout(holdout, cfg) and c["distortion"] <= (
+                    cfg.select_void_distortion_ratio * m["distortion"]):
+                # the matches predict none of each other, and chamfer-only is not clearly more distorted
+                holdout["void"] = True
+                use_chamfer = True
         reason = None
         if use_chamfer:
-            if holdout is not None:
+            if holdout is not None and holdout.get("void"):
+                why = (f"while the correspondences are no evidence either way (held out {holdout['held_out']}: a fit "
+                       f"to the others carries {holdout['half_carries']}, chamfer-only {holdout['chamfer_carries']}, "
+                       f"both < {cfg.min_trusted_landmarks}) and it is at most {cfg.select_void_distortion_ratio:g} x "
+                       f"as distorted ({c['distortion']:.3g} against {m['distortion']:.3g})")
+            elif holdout is not None:
                 why = (f"and carries as many correspondences the matched fit did not see to within {radius:.3g} m of "
                        f"their targets as a fit to the others does ({holdout['agreement']['chamfer']:.0%} of "
                        f"{holdout['held_out']}, against {holdout['agreement']['half']:.0%})")
@@ -174,6 +192,7 @@ class NDPBackend:
                  for name, warp in (("half", half.deformation.warp), ("chamfer", chamfer.deformation.warp))}
         agreement = {name: float(a.to(src_l.dtype).mean()) for name, a in agree.items()}
         carried = int(agree["chamfer"].sum())
+        info["half_carries"] = int(agree["half"].sum())
         prefers = (agreement["chamfer"] >= cfg.select_agreement_ratio * agreement["half"]
                    and carried >= cfg.min_trusted_landmarks)
         info.update(fitted=int(fit_idx.numel()), held_out=int(check_idx.numel()), agreement=agreement,

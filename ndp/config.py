@@ -131,6 +131,11 @@ class NDPConfig:
     them; ndp/backend.py). A fit agrees with the matches it was fitted to by construction, so its own agreement
     overstates how much the matches tell; needs at least 2 · max(min_trusted_landmarks, min_landmarks) used
     correspondences, otherwise the plain agreement test stays."""
+    select_void_distortion_ratio: Optional[float] = None
+    """Where the held-out test (select_holdout) ran and is no evidence either way, because neither the fit to half of
+    the correspondences nor chamfer-only carries min_trusted_landmarks of the held-out ones, keep chamfer-only when
+    it explains the data clearly better (select_chamfer_ratio) and is at most this times as distorted as the matched
+    fit (ndp/backend.py). None: off, the matched fit stays there (docs/PRUNING.md)."""
     use_confidence: bool = False
     """Weight each landmark's penalty by its correspondence confidence (weighted mean)."""
     min_landmarks: int = 3
@@ -161,7 +166,8 @@ class NDPConfig:
         if self.min_trusted_landmarks < 0:
             bad("min_trusted_landmarks", f"must be >= 0, got {self.min_trusted_landmarks}")
         for name in ("w_cd", "stop_loss", "rel_tol", "landmark_scale_adaptive", "trust_factor", "select_chamfer_ratio",
-                     "select_distortion_ratio", "select_agreement_ratio", "select_refit_ratio"):
+                     "select_distortion_ratio", "select_agreement_ratio", "select_refit_ratio",
+                     "select_void_distortion_ratio"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:

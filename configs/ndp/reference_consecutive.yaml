@@ -46,6 +46,7 @@
 #   select_refit: false
 #   select_refit_ratio: 0.5
 #   select_holdout: false
+#   select_void_distortion_ratio: null
 #   use_confidence: false
 #   min_landmarks: 3
 backend:

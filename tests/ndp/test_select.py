@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -380,3 +381,30 @@ def test_backend_asks_the_holdout_test_only_where_agreement_decides(monkeypatch,
     calls.clear()
     NDPBackend({**options, "select_chamfer_ratio": 0.0, "select_holdout": True}, device="cpu", seed=0).fit(pair, corr)
     assert not calls
+
+
+@pytest.mark.parametrize("half, ratio, chosen", [(0, 100.0, "chamfer"), (0, None, "matched"), (0, 0.0, "matched"),
+                                                 (8, 100.0, "matched")])
+def test_void_holdout_lets_the_distortion_decide(monkeypatch, half, ratio, chosen):
+    """The held-out test ran and neither the half fit nor chamfer-only carries min_trusted_landmarks (8) of the held-out
+    matches: with select_void_distortion_ratio set, chamfer-only is kept when it is at most that times as distorted
+    (100: always here; 0: never, its distortion is positive); off (None), or with the half fit carrying 8, the matched
+    fit stays as before."""
+    pair = _complete_pair()
+    corr = _shifted_region(pair, 2, 0.0)
+
+    def stand_in(self, src, tgt, landmarks, weights, chamfer, cfg, radius):
+        return {"prefers_chamfer": False, "held_out": 10, "half_carries": half, "chamfer_carries": 1,
+                "agreement": {"half": half / 10, "chamfer": 0.1}, "reason": "stand-in"}
+
+    monkeypatch.setattr(NDPBackend, "_holdout_agreement", stand_in)
+    options = {"max_iters": 40, "levels": 5, "select_chamfer_ratio": 100.0, "select_distortion_ratio": 0.0,
+               "select_agreement_ratio": 100.0, "select_holdout": True, "select_void_distortion_ratio": ratio}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fitted = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+    sel = fitted.diagnostics["selection"]
+    assert sel["chosen"] == chosen
+    assert bool(sel["holdout"].get("void")) == (chosen == "chamfer")
+    if chosen == "chamfer":
+        assert "no evidence either way" in fitted.diagnostics["fallback"] and "carries 0, chamfer-only 1" in sel["reason"]
