@@ -51,12 +51,11 @@ def repeat_seeds(config: dict, repeats: int) -> list[int]:
 def kept_fit(report: dict):
     """Which NDP fit a ``report.json`` kept: "matched", "chamfer" or "refit" (the back-end's choice against
     chamfer-only, and the refit of a kept chamfer-only fit), "fallback" (too few trusted matches: chamfer-only
-    without a choice), or None (no correspondences, another back-end)."""
-    backend = (report.get("diagnostics") or {}).get("backend") or {}
-    selection = backend.get("selection")
-    if selection is not None:
-        return selection.get("chosen")
-    return "fallback" if backend.get("fallback") else None
+    without a choice), or None (no correspondences, another back-end): ``ndp.backend.kept_fit`` of its
+    ``diagnostics.backend``."""
+    from ndp.backend import kept_fit as backend_kept_fit
+
+    return backend_kept_fit((report.get("diagnostics") or {}).get("backend") or {})
 
 
 def cactus_view_pair(folder: Path, a: int, b: int, path: Path, seed: int, extent: float) -> str:

@@ -133,6 +133,7 @@ def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str
     import copy
     import warnings
 
+    from ndp.backend import kept_fit
     from nonrigid.errors import InputError
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
@@ -149,9 +150,8 @@ def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             result = pipe.run(pair, seed=pair_run_seed(pair.name, int(seed)))
-        backend = result.diagnostics.get("backend") or {}
-        selection = backend.get("selection") or {}
-        kept = selection.get("chosen") or ("fallback" if backend.get("fallback") else "matched")
+        # no choice recorded and no fallback: the matched fit was kept without a choice (select_against_chamfer off)
+        kept = kept_fit(result.diagnostics.get("backend") or {}) or "matched"
         rows.append({"pair": str(path), "EPE": float(result.metrics["EPE"]), "AccR": float(result.metrics["AccR"]),
                      "kept_fit": kept})
     count = max(1, len(rows))

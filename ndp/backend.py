@@ -21,7 +21,7 @@ from .config import NDPConfig
 from .optimizer import NDPOptimizer
 from .pyramid import NeuralDeformationPyramid
 
-__all__ = ["NDPBackend"]
+__all__ = ["NDPBackend", "kept_fit"]
 
 
 DEFAULT_CHAMFER_PRESET = "reference_consecutive"
@@ -41,6 +41,17 @@ def _only_user_landmarks(correspondences: Optional[Correspondences]) -> bool:
     if correspondences is None or not len(correspondences):
         return False
     return int(correspondences.meta.get("landmarks", 0) or 0) == len(correspondences)
+
+
+def kept_fit(diagnostics: dict) -> Optional[str]:
+    """Which fit the back-end's ``diagnostics`` (a deformation's, ``report.json``'s ``diagnostics.backend``) kept:
+    "matched", "chamfer" or "refit" (the choice against chamfer-only, and the refit of a kept chamfer-only fit),
+    "fallback" (too few trusted matches: chamfer-only without a choice), or None (no choice was made: no
+    correspondences, the choice switched off, another back-end)."""
+    selection = (diagnostics or {}).get("selection")
+    if selection is not None:
+        return selection.get("chosen")
+    return "fallback" if (diagnostics or {}).get("fallback") else None
 
 
 def _void_holdout(holdout: dict, cfg: NDPConfig) -> bool:
@@ -192,11 +203,11 @@ class NDPBackend:
                  for name, warp in (("half", half.deformation.warp), ("chamfer", chamfer.deformation.warp))}
         agreement = {name: float(a.to(src_l.dtype).mean()) for name, a in agree.items()}
         carried = int(agree["chamfer"].sum())
-        info["half_carries"] = int(agree["half"].sum())
         prefers = (agreement["chamfer"] >= cfg.select_agreement_ratio * agreement["half"]
                    and carried >= cfg.min_trusted_landmarks)
         info.update(fitted=int(fit_idx.numel()), held_out=int(check_idx.numel()), agreement=agreement,
-                    chamfer_carries=carried, prefers_chamfer=bool(prefers), radius=radius,
+                    chamfer_carries=carried, half_carries=int(agree["half"].sum()), prefers_chamfer=bool(prefers),
+                    radius=radius,
                     half_fit={k: half.diagnostics.get(k) for k in ("landmarks_given", "landmarks_trusted")})
         info["reason"] = (f"held out {info['held_out']}: a fit to the other {info['fitted']} carries "
                           f"{agreement['half']:.0%} of them to within {radius:.3g} m, chamfer-only "
