@@ -552,6 +552,7 @@ def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list
                 row["chamfer_before"] = result.diagnostics.get("chamfer_before")
                 row["chamfer_after"] = result.diagnostics.get("chamfer_after")
                 row["fallback"] = result.diagnostics.get("backend", {}).get("fallback")
+                row["selection"] = selection_record(result.diagnostics.get("backend", {}))
                 if reference is not None:
                     row.update(reference_residuals(result.deformation, reference, run.eval_cfg.match_thresh))
                 if spec.key in keep_flow:
@@ -577,6 +578,25 @@ REFERENCE_RADIUS = EvalConfig.match_thresh
 """The default radius of :func:`reference_residuals`: the inlier threshold of IR (``eval.match_thresh``,
 docs/EVALUATION.md), which is also about how far a reference match of coarse nodes may itself be from the true
 motion. The results page passes its config's ``match_thresh``."""
+
+
+def selection_record(backend: dict) -> Optional[dict]:
+    """What a row's back-end chose and on what evidence, from ``diagnostics.backend``: the kept fit
+    (:func:`ndp.backend.kept_fit`), both fits' distortion and chamfer, and the held-out counts where that test ran.
+    None where no choice was made (no correspondences, another back-end)."""
+    from ndp.backend import kept_fit
+
+    chosen = kept_fit(backend)
+    if chosen is None:
+        return None
+    record = {"chosen": chosen}
+    selection = backend.get("selection") or {}
+    for fit, signals in (selection.get("signals") or {}).items():
+        record[fit] = {k: signals.get(k) for k in ("chamfer", "distortion", "agreement")}
+    holdout = selection.get("holdout")
+    if holdout is not None:
+        record["holdout"] = {k: holdout.get(k) for k in ("held_out", "half_carries", "chamfer_carries", "void")}
+    return record
 
 
 def reference_residuals(deformation, reference: Correspondences, radius: float = REFERENCE_RADIUS) -> dict:

@@ -17,7 +17,7 @@ import torch
 
 from diffpcr.model import save_checkpoint
 from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs, check_claims,
-                                matcher_settings, render_page)
+                                matcher_settings, render_page, selection_record)
 from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
@@ -171,6 +171,36 @@ def test_every_setting_has_a_row_per_pair_with_finite_metrics(page):
     assert cpd["seconds"] > 0
     line = next(ln for ln in page["text"].splitlines() if ln.startswith(f"| {pipeline['labels']['cpd']} |"))
     assert "not available" not in line and line.endswith("| 2 |"), line
+
+
+def test_pipeline_rows_record_which_fit_the_back_end_kept(page):
+    """Every NDP row with correspondences says which fit was kept and on what signals; rows without any say none."""
+    for row in page["results"]["sections"]["4dmatch"]["pipeline"]["rows"]:
+        record = row.get("selection")
+        if row["setting"] in ("none+ndp", "cpd"):
+            assert record is None, row
+            continue
+        assert record["chosen"] in ("matched", "chamfer", "refit", "fallback"), row
+        if record["chosen"] in ("chamfer", "fallback"):
+            assert row["fallback"].startswith("chamfer"), row
+        else:
+            assert row["fallback"] is None, row
+        if record["chosen"] != "fallback":
+            assert set(record) >= {"matched", "chamfer"}
+            assert all(record[f]["distortion"] >= 0 and record[f]["chamfer"] >= 0 for f in ("matched", "chamfer"))
+
+
+def test_selection_record_reads_the_back_end_diagnostics():
+    assert selection_record({}) is None  # no correspondences: no choice
+    assert selection_record({"fallback": "chamfer: only 3 landmarks"}) == {"chosen": "fallback"}
+    signals = {"matched": {"chamfer": 0.1, "distortion": 0.03, "agreement": 0.09, "points": 5},
+               "chamfer": {"chamfer": 0.02, "distortion": 0.16, "agreement": 0.07, "points": 5}}
+    holdout = {"held_out": 114, "half_carries": 4, "chamfer_carries": 7, "radius": 0.04}
+    record = selection_record({"selection": {"chosen": "matched", "signals": signals, "holdout": holdout}})
+    assert record == {"chosen": "matched",
+                      "matched": {"chamfer": 0.1, "distortion": 0.03, "agreement": 0.09},
+                      "chamfer": {"chamfer": 0.02, "distortion": 0.16, "agreement": 0.07},
+                      "holdout": {"held_out": 114, "half_carries": 4, "chamfer_carries": 7, "void": None}}
 
 
 def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
