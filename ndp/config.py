@@ -219,13 +219,14 @@ PRESETS: dict[str, dict] = {
     # level 0.02 m (landmark_noise_factor > 0 would stop it at the residuals' own noise level instead: it
     # broke the chamfer fallback and the 80 %-outlier case, tests/ndp); the penalty is divided by s^2, so clean landmarks end as stiff as LNDP's while outliers stop
     # pulling; fewer than 8 landmarks that agree with the result -> chamfer-only refit. Chosen on the
-    # synthetic validation split (docs/PRUNING.md).
+    # synthetic validation split (docs/PRUNING.md). Where the held-out test shows nothing (neither fit carries 8
+    # held-out matches), chamfer-only is kept when at most 1.25x as distorted (validation rows, docs/PRUNING.md).
     "robust": {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
-        "select_agreement_ratio": 0.9, "select_holdout": True,
+        "select_agreement_ratio": 0.9, "select_holdout": True, "select_void_distortion_ratio": 1.25,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

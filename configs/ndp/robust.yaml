@@ -46,7 +46,7 @@
 #   select_refit: false
 #   select_refit_ratio: 0.5
 #   select_holdout: true  *
-#   select_void_distortion_ratio: null
+#   select_void_distortion_ratio: 1.25  *
 #   use_confidence: true  *
 #   min_landmarks: 3
 backend:

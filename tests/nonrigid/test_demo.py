@@ -43,12 +43,14 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     """The back-end fitted with the matches (an untrained matcher's matches fall back before any choice) and
     then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals; where
     the rule's agreement test decided, the held-out test (``selection.holdout``) had the last word."""
+    from ndp.backend import _void_holdout
     from ndp.config import preset
     from ndp.select import prefer_chamfer
 
     backend = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]["backend"]
     selection = backend["selection"]
-    assert selection["matched_fit"]["landmarks_trusted"] >= preset("robust").min_trusted_landmarks
+    config = preset("robust")
+    assert selection["matched_fit"]["landmarks_trusted"] >= config.min_trusted_landmarks
     signals = selection["signals"]
     chose_chamfer = prefer_chamfer(signals["matched"], signals["chamfer"], selection["chamfer_ratio"],
                                    selection["distortion_ratio"], selection["agreement_ratio"])
@@ -56,6 +58,11 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     if holdout is not None:  # asked only where the rule kept the matched fit on the agreement test
         assert not chose_chamfer
         chose_chamfer = holdout["prefers_chamfer"]
+        if not chose_chamfer and _void_holdout(holdout, config):
+            # the held-out test showed nothing: chamfer-only is kept when it is not clearly more distorted
+            chose_chamfer = signals["chamfer"]["distortion"] <= (
+                config.select_void_distortion_ratio * signals["matched"]["distortion"])
+            assert holdout.get("void", False) == chose_chamfer
     assert selection["chosen"] == ("chamfer" if chose_chamfer else "matched")
     if chose_chamfer:
         assert backend["fallback"].startswith("chamfer: the chamfer-only fit explains the surfaces better")
