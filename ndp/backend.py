@@ -54,14 +54,6 @@ def kept_fit(diagnostics: dict) -> Optional[str]:
     return "fallback" if (diagnostics or {}).get("fallback") else None
 
 
-def _void_holdout(holdout: dict, cfg: NDPConfig) -> bool:
-    """True when ``select_void_distortion_ratio`` is set and the held-out test ran without evidence either way: neither
-    the fit to half the correspondences nor chamfer-only carries ``min_trusted_landmarks`` of the held-out ones."""
-    return (cfg.select_void_distortion_ratio is not None and bool(holdout.get("held_out"))
-            and holdout.get("half_carries", 0) < cfg.min_trusted_landmarks
-            and holdout.get("chamfer_carries", 0) < cfg.min_trusted_landmarks)
-
-
 class NDPBackend:
     """Back-end ``ndp``: ``fit(pair, correspondences | None) -> NeuralDeformationPyramid``.
 
@@ -112,7 +104,7 @@ class NDPBackend:
                                 chamfer_cfg: NDPConfig):
         """Fit chamfer-only (``chamfer_cfg``) too and keep whichever fit ndp/select.py prefers: (optimiser result,
         diagnostics)."""
-        from .select import fit_signals, prefer_chamfer, rule_tests, used_landmarks
+        from .select import fit_signals, prefer_chamfer, rule_tests, used_landmarks, void_prefers_chamfer
 
         chamfer = NDPOptimizer(chamfer_cfg).fit(src, tgt)
         # agreement: the correspondences the matched fit used, within its trust radius
@@ -133,8 +125,8 @@ class NDPBackend:
             # more of the matches: ask whether it still does on matches it was not fitted to
             holdout = self._holdout_agreement(src, tgt, landmarks, used_weights, chamfer, cfg, radius)
             use_chamfer = holdout["prefers_chamfer"]
-            if not use_chamfer and _void_holdout(holdout, cfg) and c["distortion"] <= (
-                    cfg.select_void_distortion_ratio * m["distortion"]):
+            if not use_chamfer and void_prefers_chamfer(holdout, m, c, cfg.min_trusted_landmarks,
+                                                        cfg.select_void_distortion_ratio):
                 # the matches predict none of each other, and chamfer-only is not clearly more distorted
                 holdout["void"] = True
                 use_chamfer = True

@@ -33,7 +33,8 @@ import torch
 from nonrigid.metrics import chamfer_l1
 from nonrigid.ops.knn import knn
 
-__all__ = ["fit_signals", "prefer_chamfer", "rule_tests", "used_landmarks", "agreeing", "knn_indices"]
+__all__ = ["fit_signals", "prefer_chamfer", "rule_tests", "holdout_is_void", "void_prefers_chamfer", "used_landmarks",
+           "agreeing", "knn_indices"]
 
 
 def knn_indices(points: torch.Tensor, k: int, chunk: int = 4096) -> torch.Tensor:
@@ -127,3 +128,21 @@ def prefer_chamfer(matched: dict, chamfer: dict, chamfer_ratio: float, distortio
     tests = rule_tests(matched, chamfer, chamfer_ratio, distortion_ratio, agreement_ratio)
     either = [tests[name] for name in ("distortion", "agreement") if tests[name] is not None]
     return tests["chamfer"] and (any(either) if either else True)
+
+
+def holdout_is_void(holdout: dict | None, min_trusted: int) -> bool:
+    """True when the held-out test (``selection.holdout`` of the back-end's diagnostics) ran but is no evidence
+    either way: neither the fit to half the correspondences nor chamfer-only carries ``min_trusted`` of the held-out
+    ones to their targets."""
+    return (holdout is not None and bool(holdout.get("held_out"))
+            and holdout.get("half_carries", 0) < int(min_trusted)
+            and holdout.get("chamfer_carries", 0) < int(min_trusted))
+
+
+def void_prefers_chamfer(holdout: dict | None, matched: dict, chamfer: dict, min_trusted: int,
+                         void_ratio: float | None) -> bool:
+    """The void rule (``select_void_distortion_ratio``, docs/PRUNING.md): where the held-out test is no evidence
+    (:func:`holdout_is_void`), chamfer-only is kept when it is at most ``void_ratio`` times as distorted as the
+    matched fit, ``distortion_c ≤ void_ratio · distortion_m``. False when ``void_ratio`` is None (the rule off)."""
+    return (void_ratio is not None and holdout_is_void(holdout, min_trusted)
+            and chamfer["distortion"] <= float(void_ratio) * matched["distortion"])

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from ndp.backend import NDPBackend
-from ndp.select import agreeing, fit_signals, knn_indices, prefer_chamfer, rule_tests, used_landmarks
+from ndp.select import (agreeing, fit_signals, holdout_is_void, knn_indices, prefer_chamfer, rule_tests, used_landmarks,
+                        void_prefers_chamfer)
 from nonrigid.types import Correspondences, PointCloudPair
 
 
@@ -408,3 +409,26 @@ def test_void_holdout_lets_the_distortion_decide(monkeypatch, half, ratio, chose
     assert bool(sel["holdout"].get("void")) == (chosen == "chamfer")
     if chosen == "chamfer":
         assert "no evidence either way" in fitted.diagnostics["fallback"] and "carries 0, chamfer-only 1" in sel["reason"]
+
+
+@pytest.mark.parametrize("holdout, void", [
+    (None, False),  # the held-out test was not asked
+    ({"held_out": 0, "half_carries": 0, "chamfer_carries": 0}, False),  # asked, but nothing could be held out
+    ({"held_out": 20, "half_carries": 7, "chamfer_carries": 7}, True),  # both below 8
+    ({"held_out": 20, "half_carries": 8, "chamfer_carries": 0}, False),  # the half fit is evidence
+    ({"held_out": 20, "half_carries": 0, "chamfer_carries": 8}, False),  # chamfer-only is evidence
+])
+def test_holdout_is_void_by_its_definition(holdout, void):
+    assert holdout_is_void(holdout, 8) is void
+
+
+@pytest.mark.parametrize("ratio, c_distortion, expected", [(1.25, 0.125, True), (1.25, 0.1251, False),
+                                                          (None, 0.01, False), (0.0, 0.0, True)])
+def test_void_prefers_chamfer_compares_the_distortions(ratio, c_distortion, expected):
+    """Closed-form cases of distortion_c ≤ ratio · distortion_m on a void held-out test (1.25 · 0.1 = 0.125 is
+    kept: the comparison is inclusive); a test that was evidence never lets the rule decide."""
+    void = {"held_out": 20, "half_carries": 1, "chamfer_carries": 2}
+    matched, chamfer = {"distortion": 0.1}, {"distortion": c_distortion}
+    assert void_prefers_chamfer(void, matched, chamfer, 8, ratio) is expected
+    evidence = {**void, "half_carries": 9}
+    assert void_prefers_chamfer(evidence, matched, chamfer, 8, ratio) is False

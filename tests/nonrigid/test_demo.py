@@ -43,9 +43,8 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     """The back-end fitted with the matches (an untrained matcher's matches fall back before any choice) and
     then chose between that fit and chamfer-only by the rule of ndp/select.py, recording both fits' signals; where
     the rule's agreement test decided, the held-out test (``selection.holdout``) had the last word."""
-    from ndp.backend import _void_holdout
     from ndp.config import preset
-    from ndp.select import prefer_chamfer
+    from ndp.select import holdout_is_void, prefer_chamfer
 
     backend = json.loads((demo_run["out"] / "report.json").read_text())["diagnostics"]["backend"]
     selection = backend["selection"]
@@ -58,7 +57,7 @@ def test_demo_trusts_its_correspondences_and_chooses_between_the_fits(demo_run):
     if holdout is not None:  # asked only where the rule kept the matched fit on the agreement test
         assert not chose_chamfer
         chose_chamfer = holdout["prefers_chamfer"]
-        if not chose_chamfer and _void_holdout(holdout, config):
+        if not chose_chamfer and holdout_is_void(holdout, config.min_trusted_landmarks):
             # the held-out test showed nothing: chamfer-only is kept when it is not clearly more distorted
             chose_chamfer = signals["chamfer"]["distortion"] <= (
                 config.select_void_distortion_ratio * signals["matched"]["distortion"])
