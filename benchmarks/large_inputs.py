@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .options import kept_fit, repeat_seeds
+from .options import kept_fit, repeat_seeds, weights_override
 
 __all__ = ["bench_large", "subdivide_pair", "write_case", "measure_run", "run_command", "SUBDIVISIONS"]
 
@@ -144,6 +144,9 @@ def bench_large(config: dict, repeats: int, testdata: Path, quiet: bool, options
     if not (testdata / "cactus" / SOURCE).is_file():
         return {"skipped": f"{testdata / 'cactus' / SOURCE} not found"}
     seeds = repeat_seeds(config, repeats)
+    weights = weights_override(options)
+    if weights is not None:  # a candidate checked before it replaces the shipped file
+        config = {**config, "matcher": {**(config.get("matcher") or {}), "weights": weights}}
     scratch = Path(tempfile.mkdtemp(prefix="nonrigid-large-"))
     try:
         for seed in seeds:
@@ -186,6 +189,7 @@ def bench_large(config: dict, repeats: int, testdata: Path, quiet: bool, options
         "commands": commands,
         "subdivision": f"{SUBDIVISIONS} x trimesh.remesh.subdivide (midpoint) of {SOURCE} and {TARGET}",
         "cpu_threads": os.cpu_count(),
+        "weights": weights or "shipped",
     }
 
 

@@ -10,8 +10,9 @@ from __future__ import annotations
 import argparse
 import shlex
 from pathlib import Path
+from typing import Optional
 
-__all__ = ["add_bench_options", "cactus_view_pair", "data_folders", "kept_fit", "repeat_seeds"]
+__all__ = ["add_bench_options", "cactus_view_pair", "data_folders", "kept_fit", "repeat_seeds", "weights_override"]
 
 
 def add_bench_options(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +42,20 @@ def data_folders(options: dict) -> dict:
     """``{"4dmatch": folder, "4dlomatch": folder}`` for the ``--data-*`` options that were given."""
     return {name: options[key] for name, key in (("4dmatch", "data_4dmatch"), ("4dlomatch", "data_4dlomatch"))
             if options.get(key)}
+
+
+def weights_override(options: Optional[dict]) -> Optional[str]:
+    """The ``--weights`` checkpoint as an absolute path, for benchmarks that run ``nonrigid run`` (variants, large
+    inputs) and pass it on as ``matcher.weights``; None for the shipped weights. A missing file is an InputError."""
+    given = (options or {}).get("weights")
+    if not given:
+        return None
+    path = Path(given).resolve()
+    if not path.is_file():
+        from nonrigid.errors import InputError
+
+        raise InputError(given, "weights file not found")
+    return str(path)
 
 
 def repeat_seeds(config: dict, repeats: int) -> list[int]:

@@ -21,7 +21,7 @@ from typing import Optional
 
 import numpy as np
 
-from .options import kept_fit, repeat_seeds
+from .options import kept_fit, repeat_seeds, weights_override
 
 __all__ = ["VARIANTS", "bench_variants", "write_variant"]
 
@@ -71,6 +71,7 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
     if not (cactus / "cactus5.ply").is_file():
         return {"skipped": f"no {cactus}/cactus5.ply"}
     cache = Path(options.get("cache") or "out/variants_cache")
+    weights = weights_override(options)
     seeds = repeat_seeds(config, repeats)
     rows = {}
     for label, factor, axis, degrees in VARIANTS:
@@ -80,6 +81,8 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
         for seed in seeds:
             cmd = [sys.executable, "-m", "nonrigid", "run", "--source", str(src), "--target", str(tgt),
                    "--out", str(folder / "run"), "--no-preview", "--quiet", "--seed", str(seed)]
+            if weights is not None:  # a candidate checked before it replaces the shipped file
+                cmd += ["--set", f"matcher.weights={weights}"]
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, capture_output=True, text=True)
             seconds = time.perf_counter() - t0
@@ -114,7 +117,7 @@ def bench_variants(config: dict, repeats: int, testdata: Path, quiet: bool, opti
         checks.append({"variant": label, "ratio": ratio, "limit": LIMITS[kind],
                        "ok": ratio is not None and ratio <= LIMITS[kind]})
     return {"pair": "cactus5.ply -> cactus13.ply", "rows": rows, "checks": checks,
-            "failed": [c["variant"] for c in checks if not c["ok"]]}
+            "failed": [c["variant"] for c in checks if not c["ok"]], "weights": weights or "shipped"}
 
 
 bench_variants.on_request = True
