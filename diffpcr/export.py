@@ -90,6 +90,7 @@ def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[
         "cpu_hours": state.get("cpu_hours"),
         "wall_hours": state.get("wall_hours"),
         "overrides": overrides,
+        **({"averaged_from": ckpt.payload["averaged_from"]} if ckpt.payload.get("averaged_from") else {}),
         **({"comparison": comparison} if comparison else {}),
     }
     save_checkpoint(out, model, provenance=provenance)

@@ -85,6 +85,8 @@ class TrainOptions:
         device: "cpu" or "cuda"; val_steps: reverse steps of the validation sampler (few, to keep it cheap);
         val_limit: at most this many validation pairs (None = all); workers: DataLoader processes;
         save_every: also write ``last.pt`` every this many steps (0 = per epoch and at the end);
+        keep_epochs: also keep every finished epoch's weights as ``epochs/epoch_NNN.pt`` (weights and position only,
+            no optimiser: candidates for the export's gate and for ``python -m diffpcr.average``).
         progress: a tqdm bar on rank 0.
         threads: torch threads of the training process (None: torch's default); loader workers use one each.
         eval: how validation scores the matches: the ``eval`` section of ``nonrigid run``/``eval``
@@ -103,6 +105,7 @@ class TrainOptions:
     val_limit: Optional[int] = None
     workers: int = 0
     save_every: int = 0
+    keep_epochs: bool = False
     progress: bool = True
     eval: Optional[EvalConfig] = None
     threads: Optional[int] = None
@@ -551,6 +554,17 @@ def _save(run: _Run, name: str) -> None:
                     eval=asdict(run.eval_cfg))
 
 
+def _keep_epoch(run: _Run) -> None:
+    """Rank 0: the finished epoch's weights as ``epochs/epoch_NNN.pt`` (NNN = epochs done), with the run's position
+    and data record but no optimiser, scheduler or RNG state: a candidate to export or average, not to resume."""
+    if not run.dist_info.main:
+        return
+    (run.out / "epochs").mkdir(exist_ok=True)
+    save_checkpoint(run.out / "epochs" / f"epoch_{run.state.epoch:03d}.pt", run.model, epoch=run.state.epoch,
+                    step=run.state.step, train_state=run.state.to_dict(), data=run.data_record,
+                    eval=asdict(run.eval_cfg))
+
+
 def _validate_and_keep_best(run: _Run) -> None:
     """Validate (when there is a validation set), log the row and save ``best.pt`` on a new best IR + NFMR."""
     if run.val_set is None:
@@ -705,6 +719,8 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         state.batch_in_epoch = 0
         _validate_and_keep_best(run)
         _save(run, "last.pt")
+        if opts.keep_epochs:
+            _keep_epoch(run)
     log.close()
     if state.last_val is None or state.last_val["step"] != state.step:
         _validate_and_keep_best(run)
@@ -761,7 +777,7 @@ def _handler(args) -> int:
         data=Path(data), out=Path(out), val_data=Path(val_data) if val_data else None,
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
-        save_every=args.save_every, progress=not args.quiet, eval=eval_cfg, threads=args.threads,
+        save_every=args.save_every, keep_epochs=bool(args.keep_epochs), progress=not args.quiet, eval=eval_cfg, threads=args.threads,
         init_weights=Path(args.init_weights) if args.init_weights else None,
         resume_schedule=bool(args.resume_schedule_from_provenance),
     )
@@ -799,6 +815,8 @@ def register_cli(subparsers, parents: list) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of the training process (default: torch's; 1 is faster on a loaded machine)")
     p.add_argument("--save-every", type=int, default=0, help="also write last.pt every N steps")
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep each finished epoch's weights as OUT/epochs/epoch_NNN.pt (about 9 MB each)")
     p.set_defaults(func=_handler)
 
 

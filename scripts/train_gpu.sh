@@ -21,6 +21,8 @@
 #   GPUS     processes/GPUs (default 1; >1 runs torchrun, batch 2 per GPU)
 #   WORKERS  loader workers per process (default 4, each with its own preprocessing cache)
 #   SAVE_EVERY  also write last.pt every N steps (default 200)
+#   KEEP_EPOCHS 1 (default): also keep every finished epoch's weights as RUN/epochs/epoch_NNN.pt (about 9 MB each),
+#            candidates for the gate and for python -m diffpcr.average; 0: only last.pt and best.pt
 #   DEVICE   cuda (default) or cpu: the same chain on a CPU machine (with OMP_NUM_THREADS set to the cores to use)
 #   N_4DMATCH, N_4DLOMATCH  pairs of the two synthetic datasets (default 1000 and 400, the model card's; smaller
 #            values make a toy run, tests/diffpcr/test_train_script.py)
@@ -44,6 +46,7 @@ ROTATION_PROB=${ROTATION_PROB:-0.5}
 GPUS=${GPUS:-1}
 WORKERS=${WORKERS:-4}
 SAVE_EVERY=${SAVE_EVERY:-200}
+KEEP_EPOCHS=${KEEP_EPOCHS:-1}
 DEVICE=${DEVICE:-cuda}
 N_4DMATCH=${N_4DMATCH:-1000}
 N_4DLOMATCH=${N_4DLOMATCH:-400}
@@ -89,6 +92,7 @@ fi
 # 2. Train: resume the run folder exactly, or continue the shipped weights with their schedule.
 common=(--epochs "$EPOCHS" --device "$DEVICE" --workers "$WORKERS" --save-every "$SAVE_EVERY" --out "$RUN")
 [ -n "$MAX_STEPS" ] && common+=(--max-steps "$MAX_STEPS")
+[ "$KEEP_EPOCHS" = "1" ] && common+=(--keep-epochs)
 [ -n "$VAL_LIMIT" ] && common+=(--val-limit "$VAL_LIMIT")
 if [ -f "$RUN/last.pt" ]; then
   args=(--resume "$RUN/last.pt" "${common[@]}")

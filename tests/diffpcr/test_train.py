@@ -345,3 +345,23 @@ def test_resume_after_a_kill_between_logging_and_saving_logs_each_step_once(tmp_
         fh.write(json.dumps(dict(logged[-1], step=3)) + "\n" + '{"step": 4, "lo')
     train(None, TrainOptions(data=data, out=out, max_steps=3, val_steps=1, progress=False, resume=out / "last.pt"))
     assert [r["step"] for r in rows(log)] == [1, 2, 3]  # was [1, 2, 3, 3] and a torn line
+
+
+def test_keep_epochs_writes_each_finished_epochs_weights(tmp_path, data, one_thread):
+    """--keep-epochs: epochs/epoch_NNN.pt after every epoch, holding that epoch's weights and position (the last one
+    equals last.pt's weights) and no optimiser; without it no such folder."""
+    out = tmp_path / "run"
+    train(tiny_config(limits=(6, 12, 22, 30)),
+          TrainOptions(data=data, out=out, epochs=2, val_steps=1, progress=False, keep_epochs=True))
+    kept = sorted((out / "epochs").glob("*.pt"))
+    assert [p.name for p in kept] == ["epoch_001.pt", "epoch_002.pt"]
+    first, second = (load_checkpoint(p) for p in kept)
+    last = load_checkpoint(out / "last.pt")
+    assert first.payload["step"] == 2 and second.payload["step"] == 4 == last.payload["step"]
+    assert "optimizer" not in second.payload and second.payload["epoch"] == 2
+    for key, value in last.model_state.items():
+        assert torch.equal(value, second.model_state[key]), key
+    assert any(not torch.equal(v, second.model_state[k]) for k, v in first.model_state.items())
+    train(tiny_config(limits=(6, 12, 22, 30)),
+          TrainOptions(data=data, out=tmp_path / "plain", epochs=1, val_steps=1, progress=False))
+    assert not (tmp_path / "plain" / "epochs").exists()
