@@ -53,10 +53,8 @@ PAIRS=${PAIRS:-12}
 CACTUS_PAIRS=${CACTUS_PAIRS:-6}
 cd "$REPO"
 
-stage_abs=$(realpath -m "$STAGE")
-case "$stage_abs/" in
-  "$REPO"/*) echo "STAGE=$STAGE is inside the repository; put it elsewhere" >&2; exit 2 ;;
-esac
+. "$REPO/scripts/common.sh"
+stage_abs=$(outside_repo STAGE "$STAGE" "$REPO") || exit 2
 [ -f "$CAND" ] || { echo "error: $CAND: candidate checkpoint not found" >&2; exit 2; }
 mkdir -p "$stage_abs"
 STAGE=$stage_abs

@@ -57,10 +57,8 @@ WEIGHTS_OUT=${WEIGHTS_OUT:-diffpcr/weights/diffpcr_small.pt}
 EXPORT=${EXPORT:-0}
 cd "$REPO"
 
-run_abs=$(realpath -m "$RUN")
-case "$run_abs/" in
-  "$REPO"/*) echo "RUN=$RUN is inside the repository; put it elsewhere" >&2; exit 2 ;;
-esac
+. "$REPO/scripts/common.sh"
+outside_repo RUN "$RUN" "$REPO" > /dev/null
 
 # 1. Data: the model card's splits (nonrigid synth is seeded: the same pairs every time), then DATA/mix.
 synth() {  # folder, then nonrigid synth's options: every split when the folder is new, else the missing ones
