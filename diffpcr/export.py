@@ -36,7 +36,8 @@ from nonrigid.fsutil import file_sha256
 
 from .model import DiffPCR, load_checkpoint, save_checkpoint
 
-__all__ = ["sha256", "export_weights", "export_if_better", "pipeline_pairs", "pipeline_scores", "main"]
+__all__ = ["sha256", "export_weights", "export_if_better", "validation_score", "rank_checkpoints", "pipeline_pairs",
+           "pipeline_scores", "main"]
 
 _PROVENANCE_KEYS = ("epoch", "step", "data")
 
@@ -47,6 +48,15 @@ sha256 = file_sha256
 
 _INFERENCE_SECTIONS = ("sampler", "correspondence")
 """Config sections an export may change: they steer inference only, never the network (so the weights still fit)."""
+
+
+def _check_overrides(overrides: Optional[list]) -> None:
+    """InputError for an override outside the inference-only sections (an export may not change the network)."""
+    from nonrigid.errors import InputError
+
+    for item in overrides or []:
+        if str(item).split(".", 1)[0] not in _INFERENCE_SECTIONS:
+            raise InputError("--set", f"{item!r}: an export may only change {', '.join(_INFERENCE_SECTIONS)}")
 
 
 def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[list] = None,
@@ -63,17 +73,14 @@ def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[
     override touches another section.
     """
     from nonrigid.config import apply_overrides
-    from nonrigid.errors import InputError
 
     from .config import from_dict, to_dict
 
     ckpt = load_checkpoint(checkpoint, "cpu")
     cfg = ckpt.config
     overrides = list(overrides or [])
+    _check_overrides(overrides)
     if overrides:
-        for item in overrides:
-            if str(item).split(".", 1)[0] not in _INFERENCE_SECTIONS:
-                raise InputError("--set", f"{item!r}: an export may only change {', '.join(_INFERENCE_SECTIONS)}")
         values = to_dict(cfg)
         apply_overrides(values, overrides)
         cfg = from_dict(values)
@@ -159,6 +166,42 @@ def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str
     return {"pairs": rows, "EPE": sum(r["EPE"] for r in rows) / count, "AccR": sum(r["AccR"] for r in rows) / count}
 
 
+def validation_score(model: DiffPCR, val_data: str | Path, val_steps: int = 5, val_limit: Optional[int] = None,
+                     seed: int = 0, data_cfg=None) -> dict:
+    """The export's comparison for one model: ``diffpcr.train.validate`` (IR, NFMR, ...) on the ``val`` split of
+    ``val_data`` (or the folder itself), ``val_steps`` reverse steps, ``seed``, the pipeline's default eval
+    settings, on the CPU, plus ``score`` = IR + NFMR (%); the pairs are read as ``data_cfg`` (default the model's
+    config) caps them. Raises InputError when there are no pairs."""
+    from nonrigid.errors import InputError
+    from nonrigid.pipeline import EvalConfig
+
+    from .data import FourDMatchPairs, split_root
+    from .train import DistInfo, validate
+
+    dataset = FourDMatchPairs(split_root(val_data, "val"), data_cfg or model.cfg, augment=False, seed=seed)
+    if len(dataset) == 0:
+        raise InputError(val_data, "no validation pairs")
+    with torch.no_grad():
+        metrics = validate(model.eval(), dataset, val_steps, seed, DistInfo(0, 1, torch.device("cpu"), False),
+                           val_limit, EvalConfig())
+    return {**metrics, "score": metrics["IR"] + metrics["NFMR"]}
+
+
+def rank_checkpoints(paths: list, val_data: str | Path, overrides: Optional[list] = None, val_steps: int = 5,
+                     val_limit: Optional[int] = None, seed: int = 0) -> list:
+    """:func:`validation_score` of each checkpoint with the inference ``overrides`` applied (as
+    ``export_if_better`` scores a candidate), best first: [{"path", "sha256", "step", "epoch", "IR", "NFMR",
+    "score", ...}]. A cheap first look among a run's kept epochs and their averages before the gate."""
+    _check_overrides(overrides)
+    rows = []
+    for path in paths:
+        payload = load_checkpoint(path, "cpu").payload
+        rows.append({"path": str(path), "sha256": sha256(path), "step": payload.get("step"),
+                     "epoch": payload.get("epoch"),
+                     **validation_score(_as_shipped(path, overrides or []), val_data, val_steps, val_limit, seed)})
+    return sorted(rows, key=lambda r: -r["score"])
+
+
 def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Path, overrides: Optional[list] = None,
                      val_steps: int = 5, val_limit: Optional[int] = None, seed: int = 0, pipeline_count: int = 0,
                      pipeline_extra: Optional[list] = None) -> dict:
@@ -171,26 +214,14 @@ def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Pa
     file's. Returns {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline"
     (None without that test), "provenance" (when written)}.
     """
-    from nonrigid.errors import InputError
-    from nonrigid.pipeline import EvalConfig
+    from .data import split_root
 
-    from .data import FourDMatchPairs, split_root
-    from .train import DistInfo, validate
-
-    for item in overrides or []:
-        if str(item).split(".", 1)[0] not in _INFERENCE_SECTIONS:
-            raise InputError("--set", f"{item!r}: an export may only change {', '.join(_INFERENCE_SECTIONS)}")
+    _check_overrides(overrides)
     candidate = _as_shipped(checkpoint, overrides or [])
     root = split_root(val_data, "val")
-    dataset = FourDMatchPairs(root, candidate.cfg, augment=False, seed=seed)
-    if len(dataset) == 0:
-        raise InputError(val_data, "no validation pairs")
-    one = DistInfo(0, 1, torch.device("cpu"), False)
 
-    def score(model: DiffPCR) -> dict:
-        with torch.no_grad():
-            metrics = validate(model, dataset, val_steps, seed, one, val_limit, EvalConfig())
-        return {**metrics, "score": metrics["IR"] + metrics["NFMR"]}
+    def score(model: DiffPCR) -> dict:  # both files on the candidate's inputs (its cap and point limit)
+        return validation_score(model, val_data, val_steps, val_limit, seed, data_cfg=candidate.cfg)
 
     pairs = pipeline_pairs(root, pipeline_count, pipeline_extra) if (pipeline_count or pipeline_extra) else []
     cand = score(candidate)

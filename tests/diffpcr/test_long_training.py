@@ -205,3 +205,29 @@ def test_pipeline_scores_run_the_default_pipeline_like_eval(data, first_run):
     want = pipe.run(pair, seed=pair_run_seed(pair.name, 0)).metrics["EPE"]
     assert math.isfinite(got["EPE"]) and got["EPE"] == pytest.approx(want, rel=1e-6)
     assert got["pairs"][0]["kept_fit"] in ("matched", "chamfer", "fallback", "refit")
+
+
+def test_rank_scores_as_the_export_does_best_first(data, first_run, tmp_path, capsys):
+    """rank_checkpoints gives each file the score export_if_better gives it as a candidate, sorted best first; the
+    CLI marks the shipped file, writes its JSON and answers bad input with one line and exit code 2."""
+    from diffpcr.export import rank_checkpoints
+    from diffpcr.rank import main as rank_main
+
+    shipped = tmp_path / "shipped.pt"
+    export_weights(first_run / "weights.pt", shipped)
+    rows = rank_checkpoints([first_run / "weights.pt", first_run / "last.pt"], data, val_steps=1)
+    assert [r["score"] for r in rows] == sorted((r["score"] for r in rows), reverse=True)
+    for row in rows:
+        alone = export_if_better(row["path"], tmp_path / f"fresh_{row['step']}_{len(row['path'])}.pt", data,
+                                 val_steps=1)
+        assert alone["candidate"]["score"] == row["score"]
+    out = tmp_path / "rank.json"
+    assert rank_main([str(first_run / "last.pt"), "--val-data", str(data), "--val-steps", "1", "--shipped",
+                      str(shipped), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("\n") == 2 and "(shipped)" in printed
+    assert sum(bool(r.get("shipped")) for r in json.loads(out.read_text())["rows"]) == 1
+    assert rank_main([str(first_run / "last.pt"), "--val-data", str(data), "--set", "backbone.first_feats=4"]) == 2
+    assert rank_main([str(tmp_path / "missing.pt"), "--val-data", str(data)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 2 and "missing.pt" in err
