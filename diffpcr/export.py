@@ -104,13 +104,14 @@ def export_weights(checkpoint: str | Path, out: str | Path, overrides: Optional[
     return provenance
 
 
-def _as_shipped(checkpoint: str | Path, overrides: list) -> DiffPCR:
-    """The model of ``checkpoint`` with the inference ``overrides`` applied (eval mode, CPU)."""
+def _as_shipped(checkpoint, overrides: list) -> DiffPCR:
+    """The model of ``checkpoint`` (a path, or a ``Checkpoint`` already loaded) with the inference ``overrides``
+    applied (eval mode, CPU)."""
     from nonrigid.config import apply_overrides
 
     from .config import from_dict, to_dict
 
-    ckpt = load_checkpoint(checkpoint, "cpu")
+    ckpt = checkpoint if hasattr(checkpoint, "model_state") else load_checkpoint(checkpoint, "cpu")
     values = to_dict(ckpt.config)
     apply_overrides(values, list(overrides or []))
     model = DiffPCR(from_dict(values))
@@ -195,10 +196,10 @@ def rank_checkpoints(paths: list, val_data: str | Path, overrides: Optional[list
     _check_overrides(overrides)
     rows = []
     for path in paths:
-        payload = load_checkpoint(path, "cpu").payload
-        rows.append({"path": str(path), "sha256": sha256(path), "step": payload.get("step"),
-                     "epoch": payload.get("epoch"),
-                     **validation_score(_as_shipped(path, overrides or []), val_data, val_steps, val_limit, seed)})
+        ckpt = load_checkpoint(path, "cpu")  # read once: its position and its model
+        rows.append({"path": str(path), "sha256": sha256(path), "step": ckpt.payload.get("step"),
+                     "epoch": ckpt.payload.get("epoch"),
+                     **validation_score(_as_shipped(ckpt, overrides or []), val_data, val_steps, val_limit, seed)})
     return sorted(rows, key=lambda r: -r["score"])
 
 

@@ -542,27 +542,18 @@ class _Run:
     hours: _Hours
 
 
-def _save(run: _Run, name: str) -> None:
-    """Rank 0: write checkpoint ``name`` (model, optimizer, scheduler, train state, RNG states, data folders,
-    validation's eval settings), with the cumulative hours brought up to date (on every rank)."""
+def _save(run: _Run, name: str, resumable: bool = True) -> None:
+    """Rank 0: write checkpoint ``name`` (relative to the run folder: model, train state, data folders,
+    validation's eval settings and, when ``resumable``, optimizer, scheduler and RNG states), with the cumulative
+    hours brought up to date (on every rank)."""
     run.hours.update(run.state, run.dist_info)
     if not run.dist_info.main:
         return
-    save_checkpoint(run.out / name, run.model, optimizer=run.optimizer.state_dict(),
-                    scheduler=run.scheduler.state_dict(), epoch=run.state.epoch, step=run.state.step,
-                    train_state=run.state.to_dict(), rng=_rng_state(), data=run.data_record,
-                    eval=asdict(run.eval_cfg))
-
-
-def _keep_epoch(run: _Run) -> None:
-    """Rank 0: the finished epoch's weights as ``epochs/epoch_NNN.pt`` (NNN = epochs done), with the run's position
-    and data record but no optimiser, scheduler or RNG state: a candidate to export or average, not to resume."""
-    if not run.dist_info.main:
-        return
-    (run.out / "epochs").mkdir(exist_ok=True)
-    save_checkpoint(run.out / "epochs" / f"epoch_{run.state.epoch:03d}.pt", run.model, epoch=run.state.epoch,
-                    step=run.state.step, train_state=run.state.to_dict(), data=run.data_record,
-                    eval=asdict(run.eval_cfg))
+    resume = ({"optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(), "rng": _rng_state()}
+              if resumable else {})
+    (run.out / name).parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(run.out / name, run.model, epoch=run.state.epoch, step=run.state.step,
+                    train_state=run.state.to_dict(), data=run.data_record, eval=asdict(run.eval_cfg), **resume)
 
 
 def _validate_and_keep_best(run: _Run) -> None:
@@ -719,8 +710,8 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         state.batch_in_epoch = 0
         _validate_and_keep_best(run)
         _save(run, "last.pt")
-        if opts.keep_epochs:
-            _keep_epoch(run)
+        if opts.keep_epochs:  # weights and position only: a candidate to export or average, not to resume
+            _save(run, f"epochs/epoch_{state.epoch:03d}.pt", resumable=False)
     log.close()
     if state.last_val is None or state.last_val["step"] != state.step:
         _validate_and_keep_best(run)
@@ -777,7 +768,8 @@ def _handler(args) -> int:
         data=Path(data), out=Path(out), val_data=Path(val_data) if val_data else None,
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
-        save_every=args.save_every, keep_epochs=bool(args.keep_epochs), progress=not args.quiet, eval=eval_cfg, threads=args.threads,
+        save_every=args.save_every, keep_epochs=bool(args.keep_epochs), progress=not args.quiet, eval=eval_cfg,
+        threads=args.threads,
         init_weights=Path(args.init_weights) if args.init_weights else None,
         resume_schedule=bool(args.resume_schedule_from_provenance),
     )
