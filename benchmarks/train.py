@@ -1,6 +1,7 @@
 """Training throughput of the Diff-PCR matcher: where one step's time goes, and steps per hour.
 
     python -m benchmarks.train profile --data DATA/s4dm_train_small --steps 6 [--loader] --out docs/train_profile.json
+    python -m benchmarks.train machine --data DATA/s4dm_train_small [--rounds 2] --out docs/train_machine.json
     nonrigid bench --only train [--data-4dmatch DIR] [--repeats N]
 
 Both run training steps of the ``small`` preset (batch 2, augmentation on, one torch thread) through the code
@@ -16,6 +17,10 @@ with the cache, assembling the batch), the backbone, the ground truth E⁰, the 
 matching), the denoiser, the losses, the optimiser, and backward (with gradient clipping: what ``train_step``
 spends outside the forward and the optimiser). The JSON also holds every step's row, torch.profiler's heaviest
 operators of one step per path and, with ``--loader``, ``nonrigid train`` itself with 0 and 1 loader workers.
+
+``machine`` uses every core (:func:`measure_machine`): the code before in one process with a torch thread per
+core, against ``nonrigid train`` itself with the cache, in one process with as many threads and under torchrun
+with one rank per core, on the same pairs at every step of one epoch.
 
 ``bench --only train`` (on request) reports ``train.steps_per_hour`` of the default path and its ratio to the
 "before" path (and the same for the cached path). The data: the ``train`` split of ``--data-4dmatch`` (its ``val``
@@ -38,7 +43,8 @@ from typing import Optional
 
 import torch
 
-__all__ = ["PATHS", "SECTIONS", "measure_paths", "measure_loader", "bench_train", "main"]
+__all__ = ["PATHS", "SECTIONS", "epoch_plan", "measure_paths", "measure_loader", "measure_machine", "bench_train",
+           "main"]
 
 SECTIONS = ("load", "grid_subsample", "neighbours", "collate_other", "backbone", "gt", "lepard", "denoiser",
             "losses", "forward_other", "backward", "optimizer")
@@ -252,17 +258,35 @@ class _Runner:
         return row
 
 
+def epoch_plan(count: int, batch_size: int, seed: int, epoch: int) -> list:
+    """The steps of epoch ``epoch`` of one-process ``nonrigid train`` on ``count`` pairs, each a list of (epoch,
+    index) items: the order of DistributedSampler(shuffle, ``seed``) in batches of ``batch_size``. A run of R ranks
+    with ``batch_size / R`` pairs each takes the same pairs at every full step (rank r the step's items r, r + R,
+    ...; the permutation does not depend on the number of ranks, only the padding of a last partial batch
+    does)."""
+    from torch.utils.data.distributed import DistributedSampler
+
+    sampler = DistributedSampler(range(int(count)), num_replicas=1, rank=0, shuffle=True, seed=int(seed))
+    sampler.set_epoch(int(epoch))
+    order = [int(i) for i in sampler]
+    return [[(int(epoch), i) for i in order[k:k + batch_size]] for k in range(0, len(order), batch_size)]
+
+
 def measure_paths(data: Path, steps: int = 6, seed: int = 0, paths=PATHS, sections: bool = True,
-                  torch_profile: bool = False) -> dict:
+                  torch_profile: bool = False, plan: Optional[list] = None, threads: int = 1) -> dict:
     """``steps`` training steps of the small preset on every path of ``paths``, interleaved: step k of each path
-    on the same two samples (epoch 1's augmentation of pairs 2k, 2k + 1), one torch thread, after one warm-up
-    step per path that is not counted. ``sections``: time the parts of each step (module docstring)."""
-    torch.set_num_threads(1)
+    on the same two samples (epoch 1's augmentation of pairs 2k, 2k + 1, or the k-th step of ``plan``, lists of
+    (epoch, index) items), ``threads`` torch threads, after one warm-up step per path that is not counted.
+    ``sections``: time the parts of each step (module docstring)."""
+    torch.set_num_threads(int(threads))
     cfg = _small_setup(data, seed)
     runners = [_Runner(name, cfg, data) for name in paths]
     batch_size = cfg.train.batch_size
-    count = min(int(steps) + 1, len(runners[0].dataset) // batch_size)
-    plan = [[(1, k * batch_size + i) for i in range(batch_size)] for k in range(count)]
+    if plan is None:
+        count = min(int(steps) + 1, len(runners[0].dataset) // batch_size)
+        plan = [[(1, k * batch_size + i) for i in range(batch_size)] for k in range(count)]
+    else:
+        plan = [list(items) for items in plan[:int(steps) + 1]]
     for runner in runners:  # the cached path's steady state: its cache filled as by an earlier epoch
         if runner.dataset.cache_preprocessing:
             for items in plan:
@@ -274,7 +298,7 @@ def measure_paths(data: Path, steps: int = 6, seed: int = 0, paths=PATHS, sectio
         for runner in runners:
             rows[runner.name].append(runner.step(items, k, clock))
     keys = (*SECTIONS, "total") if sections else ("total",)
-    out = {"paths": list(paths), "sections": list(keys[:-1]), "steps": max(0, count - 1), "warmup_steps": 1,
+    out = {"paths": list(paths), "sections": list(keys[:-1]), "steps": max(0, len(plan) - 1), "warmup_steps": 1,
            "batch_size": batch_size,
            "neighbour_limits": list(cfg.backbone.neighbour_limits), "torch_threads": torch.get_num_threads(),
            "per_path": {}}
@@ -341,11 +365,99 @@ def measure_loader(data: Path, steps: int = 6, rounds: int = 2, seed: int = 0) -
     return out
 
 
+def _train_run_seconds(data: Path, ranks: int, batch_size: int, seed: int, steps: int, threads: int = 1) -> list:
+    """Seconds of the timed steps of ``nonrigid train`` itself on ``data`` (small preset, the preprocessing cache on,
+    ``threads`` torch threads per process, no loader worker, no validation), under torchrun with ``ranks`` processes
+    of ``batch_size`` pairs each when ``ranks`` > 1: two epochs, and the ``seconds`` of epoch 1's steps 1 to ``steps``
+    from ``train_log.jsonl`` (epoch 0 fills the cache; epoch 1's first row also holds the end of epoch 0)."""
+    import os
+    import subprocess
+    import tempfile
+
+    repo = Path(__file__).resolve().parents[1]
+    launch = ([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={int(ranks)}"]
+              if ranks > 1 else [sys.executable])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        cmd = [*launch, "-m", "diffpcr.train", "--preset", "small", "--data", str(data), "--out", str(out),
+               "--epochs", "2", "--set", f"train.batch_size={int(batch_size)}", "--set",
+               "train.cache_preprocessing=true", "--set", f"train.seed={int(seed)}", "--threads", str(int(threads)),
+               "--workers", "0", "--val-steps", "0", "--quiet"]
+        env = dict(os.environ, OMP_NUM_THREADS=str(int(threads)), PYTHONPATH=str(repo))
+        done = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}): {done.stderr[-2000:]}")
+        rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    second = [row["seconds"] for row in rows if row["epoch"] == 1]
+    return second[1:int(steps) + 1]
+
+
+def measure_machine(data: Path, processes: Optional[int] = None, rounds: int = 2, seed: int = 0) -> dict:
+    """Steps per hour of the small preset with the whole machine, on the same pairs at every step (one epoch of
+    ``data`` in training order, :func:`epoch_plan`; epoch 1's augmentation; the first step a warm-up):
+
+    - "before": the code before the throughput work in one process with ``processes`` torch threads (intra-op
+      threads were its only way to use more cores), through :func:`measure_paths`, so without a loader;
+    - "after+cache": ``nonrigid train`` with the preprocessing cache, one process, ``processes`` torch threads;
+    - "after+cache, torchrun": the same under torchrun with ``processes`` ranks of one torch thread and
+      ``batch_size / processes`` pairs each (the same pairs per step; t and ε drawn per rank, and the instance norm
+      over each rank's stack of clouds, as at inference, where the stack is one pair).
+
+    ``processes`` defaults to min(CPUs, batch size) and must divide the batch size. The paths run one after the
+    other, ``rounds`` times in turn, so a change of the machine's load shows as a spread between rounds
+    (``rounds_s``); ``ratio`` is the faster "after+cache" path's speed over "before", from the means over rounds
+    (``ratio_one_process``, ``ratio_torchrun``: each path's).
+    """
+    import os
+
+    from diffpcr.data import FourDMatchPairs
+
+    cfg = _small_setup(data, seed)
+    batch_size = int(cfg.train.batch_size)
+    procs = int(processes or max(1, min(os.cpu_count() or 1, batch_size)))
+    if procs < 1 or batch_size % procs:
+        raise ValueError(f"processes must divide the batch size {batch_size}, got {procs}")
+    count = len(FourDMatchPairs(data, cfg, augment=False, seed=cfg.train.seed))
+    if count < 2 * batch_size:
+        raise ValueError(f"{data}: needs at least {2 * batch_size} pairs, has {count}")
+    # whole batches only: the sampler's permutation does not depend on the number of ranks, its padding of a
+    # last partial batch does
+    plan = epoch_plan(count, batch_size, cfg.train.seed, 1)[:count // batch_size]
+    steps = len(plan) - 1
+    names = ("before", "after+cache", "after+cache, torchrun")
+    seconds = {name: [] for name in names}
+    for _ in range(int(rounds)):
+        before = measure_paths(data, steps=steps, seed=seed, paths=("before",), sections=False, plan=plan,
+                               threads=procs)
+        seconds["before"].append(before["per_path"]["before"]["mean_s"]["total"])
+        seconds["after+cache"].append(statistics.fmean(_train_run_seconds(data, 1, batch_size, cfg.train.seed,
+                                                                          steps, threads=procs)))
+        seconds["after+cache, torchrun"].append(statistics.fmean(_train_run_seconds(
+            data, procs, batch_size // procs, cfg.train.seed, steps)))
+    torch.set_num_threads(1)
+    mean = {name: statistics.fmean(v) for name, v in seconds.items()}
+    per_path = {name: {"mean_s": mean[name], "steps_per_hour": 3600.0 / mean[name], "rounds_s": seconds[name]}
+                for name in names}
+    per_path["before"]["torch_threads"] = procs
+    per_path["after+cache"].update(processes=1, torch_threads=procs)
+    per_path["after+cache, torchrun"].update(processes=procs, torch_threads=1, batch_size_per_process=batch_size // procs)
+    return {"processes": procs, "pairs": count, "steps": steps, "warmup_steps": 1, "rounds": int(rounds),
+            "batch_size": batch_size, "per_path": per_path,
+            "ratio": mean["before"] / min(mean["after+cache"], mean["after+cache, torchrun"]),
+            "ratio_one_process": mean["before"] / mean["after+cache"],
+            "ratio_torchrun": mean["before"] / mean["after+cache, torchrun"],
+            "ratio_rounds": [b / min(o, t) for b, o, t in zip(seconds["before"], seconds["after+cache"],
+                                                                 seconds["after+cache, torchrun"])]}
+
+
 def bench_train(config: dict, repeats: int, testdata: Path, quiet: bool, options: Optional[dict] = None) -> dict:
     """Entry point ``nonrigid.benchmarks: train`` (``nonrigid bench --only train``; module docstring).
 
     Returns {"steps_per_hour" (the default path), "steps_per_hour_cached", "steps_per_hour_before", "ratio"
-    (default / before), "ratio_cached", "steps", "data", "machine", "per_path"}.
+    (default / before), "ratio_cached", "steps", "data", "machine", "per_path"} at one torch thread, and the same
+    with the whole machine (:func:`measure_machine`, one round): "steps_per_hour_machine" (the faster of one
+    process with every core's thread and torchrun, the cache on; "machine_path" says which),
+    "steps_per_hour_machine_before" (the code before, intra-op threads), "ratio_machine", "machine_paths".
     """
     options = dict(options or {})
     folder = Path(options.get("data_4dmatch") or "DATA/s4dm_train_small")
@@ -368,10 +480,43 @@ def bench_train(config: dict, repeats: int, testdata: Path, quiet: bool, options
         print(f"train: {out['steps_per_hour']:.0f} steps/h (before {out['steps_per_hour_before']:.0f}, ratio "
               f"{out['ratio']:.2f}; with the preprocessing cache {out['steps_per_hour_cached']:.0f}, ratio "
               f"{out['ratio_cached']:.2f}); small preset, {out['steps']} steps per path, {split}", flush=True)
+    whole = measure_machine(split, rounds=1)
+    per = whole["per_path"]
+    best = min(("after+cache", "after+cache, torchrun"), key=lambda name: per[name]["mean_s"])
+    out.update(steps_per_hour_machine=per[best]["steps_per_hour"], machine_path=best,
+               steps_per_hour_machine_before=per["before"]["steps_per_hour"], ratio_machine=whole["ratio"],
+               machine_paths=whole)
+    if not quiet:
+        print(f"train, the whole machine ({whole['processes']} cores): {out['steps_per_hour_machine']:.0f} "
+              f"steps/h ({best}; before, {whole['processes']} threads: "
+              f"{out['steps_per_hour_machine_before']:.0f}; ratio {whole['ratio']:.2f}); {whole['steps']} steps "
+              "per path", flush=True)
     return out
 
 
 bench_train.on_request = True
+
+
+def _main_machine(args, split: Path, name: str, argv: Optional[list]) -> int:
+    t0 = time.perf_counter()
+    load_before = _machine()["load_average"]
+    result = measure_machine(split, processes=args.processes, rounds=args.rounds, seed=args.seed)
+    argv_text = " ".join(argv if argv is not None else sys.argv[1:])
+    result = {"command": f"python -m benchmarks.train {argv_text}",
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "data": str(split), "split": name,
+              "machine": {**_machine(), "load_average_at_start": load_before}, "wall_s": time.perf_counter() - t0,
+              **result}
+    for path, entry in result["per_path"].items():
+        rounds = ", ".join(f"{v:.3f}" for v in entry["rounds_s"])
+        print(f"{path:>24}: {entry['mean_s']:.3f} s/step ({rounds}), {entry['steps_per_hour']:.0f} steps/h")
+    print(f"ratio over before: {result['ratio']:.2f} (rounds " + ", ".join(f"{r:.2f}" for r in result["ratio_rounds"])
+          + f"); one process {result['ratio_one_process']:.2f}, torchrun {result['ratio_torchrun']:.2f}")
+    if args.out:
+        from nonrigid.fsutil import write_json
+
+        write_json(Path(args.out), result)
+        print(f"wrote {args.out}")
+    return 0
 
 
 def main(argv: Optional[list] = None) -> int:
@@ -383,8 +528,16 @@ def main(argv: Optional[list] = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--loader", action="store_true", help="also time `nonrigid train` with 0 and 1 loader workers")
     p.add_argument("--out", default=None, help="JSON to write (default: print only)")
+    m = sub.add_parser("machine", help="steps per hour with the whole machine: torchrun against the code before")
+    m.add_argument("--data", default="DATA/s4dm_train_small", help="a 4DMatch-format folder (its train split)")
+    m.add_argument("--processes", type=int, default=None, help="ranks / threads (default: min(CPUs, batch size))")
+    m.add_argument("--rounds", type=int, default=2, help="times the three paths run in turn")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--out", default=None, help="JSON to write (default: print only)")
     args = parser.parse_args(argv)
     split, name = _training_split(Path(args.data))
+    if args.what == "machine":
+        return _main_machine(args, split, name, argv)
     t0 = time.perf_counter()
     load_before = _machine()["load_average"]
     result = measure_paths(split, steps=args.steps, seed=args.seed, torch_profile=True)
