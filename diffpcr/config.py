@@ -267,6 +267,10 @@ class TrainConfig:
     cache_max_mb: float = 4096.0
     """Memory the preprocessing cache may hold per data-loading process (MB); pairs beyond it are preprocessed
     every time."""
+    ema_decay: float | None = None
+    """Keep an exponential moving average of the weights, θ̄ ← θ̄ + (1 − d)(θ − θ̄) with d = ema_decay after every
+    optimiser step, started at the weights the run starts from. A checkpoint then holds the average as its weights (what validation, ``best.pt``, an export and
+    every matcher use) and the raw weights as ``train_model`` (what a resumed run continues). None = off."""
 
 
 _SECTIONS = {
@@ -324,6 +328,8 @@ def validate(cfg: DiffPCRConfig) -> None:
         raise ValueError(f"sampler.init must be 'gaussian' or 'backbone', got {cfg.sampler.init!r}")
     if not 0.0 <= cfg.sampler.eta <= 1.0:
         raise ValueError(f"sampler.eta must lie in [0, 1], got {cfg.sampler.eta}")
+    if cfg.train.ema_decay is not None and not 0.0 < float(cfg.train.ema_decay) < 1.0:
+        raise ValueError(f"train.ema_decay must be in (0, 1) or null, got {cfg.train.ema_decay!r}")
     if cfg.train.optimizer not in ("sgd", "adam"):
         raise ValueError(f"train.optimizer must be 'sgd' or 'adam', got {cfg.train.optimizer!r}")
 

@@ -22,6 +22,8 @@
 - Compute: every checkpoint's ``train_state`` and every ``val_log.jsonl`` row carry the run's cumulative
   ``cpu_hours`` (this process, its live loader workers through psutil when installed and reaped ones, summed
   over ranks) and ``wall_hours``, carried over by ``--resume`` and ``--resume-schedule-from-provenance``.
+- Weight average (``train.ema_decay``): :class:`WeightAverage`, updated after every optimiser step; checkpoints
+  hold the average as their weights and the raw weights as ``train_model`` (for ``--resume``).
 - Randomness: the model is initialised from ``train.seed``; the epoch order is DistributedSampler(seed, epoch); each
   sample's augmentation is a function of (seed, epoch, index); t and ε of step k are drawn from a generator seeded
   by (seed, rank, k). A resumed run therefore repeats exactly what the uninterrupted run would have done.
@@ -42,6 +44,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import json
@@ -269,6 +272,7 @@ class TrainState:
     world: int = 1
     cpu_hours: float = 0.0
     wall_hours: float = 0.0
+    ema_updates: int = 0
 
     def to_dict(self) -> dict:
         """The fields as a plain dict, in declaration order (a checkpoint's ``train_state``)."""
@@ -427,9 +431,35 @@ def build_training(cfg: DiffPCRConfig, device: torch.device):
     return model, optimizer, scheduler
 
 
+class WeightAverage:
+    """The exponential moving average of a model's weights (``train.ema_decay`` = d): a frozen copy of the model,
+    started at the weights the run starts from, whose parameters follow θ̄ ← θ̄ + (1 − d)(θ − θ̄) after every
+    optimiser step (``TrainState.ema_updates`` counts them across resumes); buffers are copied. No warm-up: the
+    long runs here continue trained weights, and a run from scratch forgets its start within a few 1/(1 − d)
+    steps."""
+
+    def __init__(self, model: DiffPCR, decay: float, state: Optional[dict] = None) -> None:
+        self.decay = float(decay)
+        self.model = copy.deepcopy(model).eval()
+        for param in self.model.parameters():
+            param.requires_grad_(False)
+        if state is not None:
+            self.model.load_state_dict(state)
+
+    @torch.no_grad()
+    def update(self, model: DiffPCR) -> None:
+        """One update, towards ``model``'s current weights."""
+        weight = 1.0 - self.decay
+        for average, param in zip(self.model.parameters(), model.parameters()):
+            average.lerp_(param.detach(), weight)
+        for average, buffer in zip(self.model.buffers(), model.buffers()):
+            average.copy_(buffer)
+
+
 def resume_training(ckpt, model: DiffPCR, optimizer: torch.optim.Optimizer, scheduler, world: int) -> TrainState:
-    """Load a checkpoint's model, optimizer and scheduler states and RNG states; return its TrainState."""
-    model.load_state_dict(ckpt.model_state)
+    """Load a checkpoint's model (its raw weights ``train_model`` when it holds a weight average), optimizer and
+    scheduler states and RNG states; return its TrainState."""
+    model.load_state_dict(ckpt.payload["train_model"] if "train_model" in ckpt.payload else ckpt.model_state)
     if ckpt.payload.get("optimizer") is not None:
         optimizer.load_state_dict(ckpt.payload["optimizer"])
     if ckpt.payload.get("scheduler") is not None:
@@ -540,6 +570,12 @@ class _Run:
     items: "_EpochItems"
     loader: object
     hours: _Hours
+    ema: Optional[WeightAverage] = None
+
+    @property
+    def weights(self) -> DiffPCR:
+        """The model a checkpoint holds and validation scores: the weight average when there is one."""
+        return self.model if self.ema is None else self.ema.model
 
 
 def _save(run: _Run, name: str, resumable: bool = True) -> None:
@@ -551,8 +587,10 @@ def _save(run: _Run, name: str, resumable: bool = True) -> None:
         return
     resume = ({"optimizer": run.optimizer.state_dict(), "scheduler": run.scheduler.state_dict(), "rng": _rng_state()}
               if resumable else {})
+    if resumable and run.ema is not None:
+        resume["train_model"] = run.model.state_dict()
     (run.out / name).parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(run.out / name, run.model, epoch=run.state.epoch, step=run.state.step,
+    save_checkpoint(run.out / name, run.weights, epoch=run.state.epoch, step=run.state.step,
                     train_state=run.state.to_dict(), data=run.data_record, eval=asdict(run.eval_cfg), **resume)
 
 
@@ -561,15 +599,17 @@ def _validate_and_keep_best(run: _Run) -> None:
     if run.val_set is None:
         return
     state = run.state
-    metrics = validate(run.model, run.val_set, run.opts.val_steps, run.cfg.train.seed, run.dist_info,
+    metrics = validate(run.weights, run.val_set, run.opts.val_steps, run.cfg.train.seed, run.dist_info,
                        run.opts.val_limit, run.eval_cfg)
     score = metrics["IR"] + metrics["NFMR"]
     state.last_val = {"step": state.step, "score": score}
     run.hours.update(state, run.dist_info)
     if run.dist_info.main:
-        _append_jsonl(run.out / "val_log.jsonl", {"step": state.step, "epoch": state.epoch, **metrics, "score": score,
-                                                  "cpu_hours": state.cpu_hours, "wall_hours": state.wall_hours,
-                                                  "device": run.dist_info.device.type, "world": run.dist_info.world})
+        row = {"step": state.step, "epoch": state.epoch, **metrics, "score": score, "cpu_hours": state.cpu_hours,
+               "wall_hours": state.wall_hours, "device": run.dist_info.device.type, "world": run.dist_info.world}
+        if run.ema is not None:
+            row["ema_decay"] = run.ema.decay  # the scores are the weight average's
+        _append_jsonl(run.out / "val_log.jsonl", row)
     if state.best_score is None or score > state.best_score:
         state.best_score = score
         _save(run, "best.pt")
@@ -621,6 +661,9 @@ def _train_epoch(run: _Run) -> bool:
         losses, grad_norm, skipped = train_step(run.net, batch, run.optimizer, params, clip, gen,
                                                 tc.skip_nonfinite_grad)
         state.skipped += int(skipped)
+        if run.ema is not None and not skipped:
+            run.ema.update(run.model)
+            state.ema_updates += 1
         state.step += 1
         state.batch_in_epoch += 1
         values = _mean_losses(losses, run.dist_info)
@@ -678,6 +721,10 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         state = TrainState(world=dist_info.world)
     if dist_info.main:
         _prepare_out(out, cfg, eval_cfg, state.step)
+    ema = None
+    if tc.ema_decay is not None:  # a resumed average goes on; otherwise it starts at the weights the run starts from
+        resumed = ckpt is not None and "train_model" in ckpt.payload
+        ema = WeightAverage(model, tc.ema_decay, ckpt.model_state if resumed else None)
     net = _wrap_distributed(model, cfg, dist_info)
 
     sampler = DistributedSampler(train_set, num_replicas=dist_info.world, rank=dist_info.rank, shuffle=True,
@@ -701,7 +748,7 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     items = _EpochItems()
     loader = _make_loader(train_set, items, tc.batch_size, collate_fn, opts.workers)
     run = _Run(cfg, opts, dist_info, out, model, net, optimizer, scheduler, state, train_set, val_set, data_record,
-               sampler, max_steps, log, eval_cfg, items, loader, _Hours(state))
+               sampler, max_steps, log, eval_cfg, items, loader, _Hours(state), ema)
     while state.epoch < tc.epochs and state.step < max_steps:
         if _train_epoch(run):
             break

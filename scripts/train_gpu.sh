@@ -18,6 +18,8 @@
 #   ROTATION_DEG  rotation augmentation range (default 20, the shipped recipe; 180 with ROTATION_PROB=1.0 is
 #            Lepard's full range, for a rotation-robust network)
 #   ROTATION_PROB rotation augmentation probability (default 0.5)
+#   EMA_DECAY the weight average's decay (train.ema_decay; default 0.999, about the last 1000 steps; "null": off).
+#            Checkpoints, validation, best.pt and the export then hold the average. Used when a run starts.
 #   GPUS     processes/GPUs (default 1; >1 runs torchrun, batch 2 per GPU)
 #   WORKERS  loader workers per process (default 4, each with its own preprocessing cache)
 #   SAVE_EVERY  also write last.pt every N steps (default 200)
@@ -43,6 +45,7 @@ EPOCHS=${EPOCHS:-40}
 LR_DECAY=${LR_DECAY:-0.95}
 ROTATION_DEG=${ROTATION_DEG:-20}
 ROTATION_PROB=${ROTATION_PROB:-0.5}
+EMA_DECAY=${EMA_DECAY:-0.999}
 GPUS=${GPUS:-1}
 WORKERS=${WORKERS:-4}
 SAVE_EVERY=${SAVE_EVERY:-200}
@@ -99,7 +102,7 @@ else
         --resume-schedule-from-provenance --data "$DATA/mix" --val-data "$DATA/mix"
         --set train.lr_decay="$LR_DECAY" --set train.cache_preprocessing=true
         --set train.augment_rotation_deg="$ROTATION_DEG" --set train.augment_rotation_prob="$ROTATION_PROB"
-        "${common[@]}")
+        --set train.ema_decay="$EMA_DECAY" "${common[@]}")
 fi
 if [ "$GPUS" -gt 1 ]; then
   torchrun --standalone --nproc_per_node="$GPUS" -m diffpcr.train "${args[@]}"

@@ -109,4 +109,5 @@ train:
   seed: 0
   cache_preprocessing: false
   cache_max_mb: 4096.0
+  ema_decay: null
 preset: small
