@@ -10,23 +10,7 @@ import torch
 
 from diffpcr.model import load_checkpoint
 from diffpcr.train import TrainOptions, WeightAverage, train
-from tests.helpers import pair_folder, tiny_config, tiny_model
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ema_data")
-    pair_folder(root / "train", count=3, n=400)
-    pair_folder(root / "val", count=1, n=400, seed=10)
-    return root
-
-
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+from tests.helpers import tiny_config, tiny_model
 
 
 def test_the_average_follows_its_closed_form_and_copies_buffers():

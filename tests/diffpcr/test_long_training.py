@@ -14,15 +14,7 @@ from diffpcr.export import export_if_better, export_weights, main as export_main
 from diffpcr.model import load_checkpoint
 from diffpcr.train import TrainOptions, train
 from nonrigid.errors import InputError
-from tests.helpers import pair_folder, tiny_config
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("long")
-    pair_folder(root / "train", count=3, n=400)  # two batches per epoch
-    pair_folder(root / "val", count=1, n=400, seed=10)
-    return root
+from tests.helpers import tiny_config
 
 
 def rows(path):

@@ -37,15 +37,6 @@ def sets(*extra: str) -> list[str]:
     return out
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
-    """DIR/train with 3 pairs and DIR/val with 1, as `nonrigid synth` lays them out."""
-    root = tmp_path_factory.mktemp("data")
-    pair_folder(root / "train", count=3, n=400)
-    pair_folder(root / "val", count=1, n=400, seed=10)
-    return root
-
-
 def rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
@@ -174,16 +165,6 @@ def test_train_command_runs_two_steps_then_resumes(tmp_path, data):
     assert second.config.backbone.neighbour_limits == limits  # never recomputed
     step_count = lambda ck: int(next(iter(ck.payload["optimizer"]["state"].values()))["step"])  # noqa: E731
     assert step_count(second) == step_count(first) + 1
-
-
-@pytest.fixture
-def one_thread():
-    """Bit-exact comparisons need one intra-op thread: two runs with 2 threads already differ in the last bit
-    (about 3e-8 in the KPConv weights after 3 steps, measured on this project's 2-core CI machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path, data, one_thread):

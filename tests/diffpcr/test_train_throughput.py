@@ -16,15 +16,7 @@ from diffpcr.model import DiffPCR, load_checkpoint
 from diffpcr.preprocess import (_sort_by_distance_then_index, assemble_batch, build_batch, cloud_topology,
                                 used_upsample_levels)
 from diffpcr.train import TrainOptions, train
-from tests.helpers import pair_folder, tiny_config
-
-
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("throughput")
-    pair_folder(root / "train", count=3, n=400)
-    pair_folder(root / "val", count=1, n=400, seed=10)
-    return root
+from tests.helpers import tiny_config
 
 
 def _batches_equal(a, b) -> None:
