@@ -405,8 +405,8 @@ def measure_machine(data: Path, processes: Optional[int] = None, rounds: int = 2
 
     ``processes`` defaults to min(CPUs, batch size) and must divide the batch size. The paths run one after the
     other, ``rounds`` times in turn, so a change of the machine's load shows as a spread between rounds
-    (``rounds_s``); ``ratio`` is the faster "after+cache" path's speed over "before", from the means over rounds
-    (``ratio_one_process``, ``ratio_torchrun``: each path's).
+    (``rounds_s``); ``ratio`` is the faster "after+cache" path's (``fastest``) speed over "before", from the means
+    over rounds (``ratio_one_process``, ``ratio_torchrun``: each path's).
     """
     import os
 
@@ -436,14 +436,16 @@ def measure_machine(data: Path, processes: Optional[int] = None, rounds: int = 2
             data, procs, batch_size // procs, cfg.train.seed, steps)))
     torch.set_num_threads(1)
     mean = {name: statistics.fmean(v) for name, v in seconds.items()}
+    fastest = min(("after+cache", "after+cache, torchrun"), key=mean.get)
     per_path = {name: {"mean_s": mean[name], "steps_per_hour": 3600.0 / mean[name], "rounds_s": seconds[name]}
                 for name in names}
     per_path["before"]["torch_threads"] = procs
     per_path["after+cache"].update(processes=1, torch_threads=procs)
-    per_path["after+cache, torchrun"].update(processes=procs, torch_threads=1, batch_size_per_process=batch_size // procs)
+    per_path["after+cache, torchrun"].update(processes=procs, torch_threads=1,
+                                             batch_size_per_process=batch_size // procs)
     return {"processes": procs, "pairs": count, "steps": steps, "warmup_steps": 1, "rounds": int(rounds),
-            "batch_size": batch_size, "per_path": per_path,
-            "ratio": mean["before"] / min(mean["after+cache"], mean["after+cache, torchrun"]),
+            "batch_size": batch_size, "per_path": per_path, "fastest": fastest,
+            "ratio": mean["before"] / mean[fastest],
             "ratio_one_process": mean["before"] / mean["after+cache"],
             "ratio_torchrun": mean["before"] / mean["after+cache, torchrun"],
             "ratio_rounds": [b / min(o, t) for b, o, t in zip(seconds["before"], seconds["after+cache"],
@@ -482,7 +484,7 @@ def bench_train(config: dict, repeats: int, testdata: Path, quiet: bool, options
               f"{out['ratio_cached']:.2f}); small preset, {out['steps']} steps per path, {split}", flush=True)
     whole = measure_machine(split, rounds=1)
     per = whole["per_path"]
-    best = min(("after+cache", "after+cache, torchrun"), key=lambda name: per[name]["mean_s"])
+    best = whole["fastest"]
     out.update(steps_per_hour_machine=per[best]["steps_per_hour"], machine_path=best,
                steps_per_hour_machine_before=per["before"]["steps_per_hour"], ratio_machine=whole["ratio"],
                machine_paths=whole)
@@ -497,25 +499,36 @@ def bench_train(config: dict, repeats: int, testdata: Path, quiet: bool, options
 bench_train.on_request = True
 
 
-def _main_machine(args, split: Path, name: str, argv: Optional[list]) -> int:
+def _measured(measure, split: Path, name: str, argv: Optional[list]) -> dict:
+    """``measure()``'s result with the command, date, data, machine (its load average before and after) and wall
+    time in front: what both subcommands write."""
     t0 = time.perf_counter()
     load_before = _machine()["load_average"]
-    result = measure_machine(split, processes=args.processes, rounds=args.rounds, seed=args.seed)
+    result = measure()
     argv_text = " ".join(argv if argv is not None else sys.argv[1:])
-    result = {"command": f"python -m benchmarks.train {argv_text}",
-              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "data": str(split), "split": name,
-              "machine": {**_machine(), "load_average_at_start": load_before}, "wall_s": time.perf_counter() - t0,
-              **result}
+    return {"command": f"python -m benchmarks.train {argv_text}",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "data": str(split), "split": name,
+            "machine": {**_machine(), "load_average_at_start": load_before}, "wall_s": time.perf_counter() - t0,
+            **result}
+
+
+def _write(out: Optional[str], result: dict) -> None:
+    if out:
+        from nonrigid.fsutil import write_json
+
+        write_json(Path(out), result)
+        print(f"wrote {out}")
+
+
+def _main_machine(args, split: Path, name: str, argv: Optional[list]) -> int:
+    result = _measured(lambda: measure_machine(split, processes=args.processes, rounds=args.rounds, seed=args.seed),
+                       split, name, argv)
     for path, entry in result["per_path"].items():
         rounds = ", ".join(f"{v:.3f}" for v in entry["rounds_s"])
         print(f"{path:>24}: {entry['mean_s']:.3f} s/step ({rounds}), {entry['steps_per_hour']:.0f} steps/h")
     print(f"ratio over before: {result['ratio']:.2f} (rounds " + ", ".join(f"{r:.2f}" for r in result["ratio_rounds"])
           + f"); one process {result['ratio_one_process']:.2f}, torchrun {result['ratio_torchrun']:.2f}")
-    if args.out:
-        from nonrigid.fsutil import write_json
-
-        write_json(Path(args.out), result)
-        print(f"wrote {args.out}")
+    _write(args.out, result)
     return 0
 
 
@@ -538,16 +551,14 @@ def main(argv: Optional[list] = None) -> int:
     split, name = _training_split(Path(args.data))
     if args.what == "machine":
         return _main_machine(args, split, name, argv)
-    t0 = time.perf_counter()
-    load_before = _machine()["load_average"]
-    result = measure_paths(split, steps=args.steps, seed=args.seed, torch_profile=True)
-    if args.loader:
-        result["loader"] = measure_loader(split, steps=args.steps, seed=args.seed)
-    argv_text = " ".join(argv if argv is not None else sys.argv[1:])
-    result = {"command": f"python -m benchmarks.train {argv_text}",
-              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "data": str(split), "split": name,
-              "machine": {**_machine(), "load_average_at_start": load_before}, "wall_s": time.perf_counter() - t0,
-              **result}
+
+    def profile() -> dict:
+        result = measure_paths(split, steps=args.steps, seed=args.seed, torch_profile=True)
+        if args.loader:
+            result["loader"] = measure_loader(split, steps=args.steps, seed=args.seed)
+        return result
+
+    result = _measured(profile, split, name, argv)
     print(f"{'section':>16}" + "".join(f"{n:>14}" for n in result["paths"]))
     for section in (*SECTIONS, "total"):
         print(f"{section:>16}" + "".join(f"{result['per_path'][n]['mean_s'][section]:13.3f}s"
@@ -557,11 +568,7 @@ def main(argv: Optional[list] = None) -> int:
     if "loader" in result:
         print("loader: " + ", ".join(f"{k} {v['steps_per_hour']:.0f} steps/h" for k, v in result["loader"].items()
                                      if isinstance(v, dict)))
-    if args.out:
-        from nonrigid.fsutil import write_json
-
-        write_json(Path(args.out), result)
-        print(f"wrote {args.out}")
+    _write(args.out, result)
     return 0
 
 

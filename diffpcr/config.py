@@ -269,8 +269,9 @@ class TrainConfig:
     every time."""
     ema_decay: float | None = None
     """Keep an exponential moving average of the weights, θ̄ ← θ̄ + (1 − d)(θ − θ̄) with d = ema_decay after every
-    optimiser step, started at the weights the run starts from. A checkpoint then holds the average as its weights (what validation, ``best.pt``, an export and
-    every matcher use) and the raw weights as ``train_model`` (what a resumed run continues). None = off."""
+    optimiser step, started at the weights the run starts from. A checkpoint then holds the average as its weights
+    (what validation, ``best.pt``, an export and every matcher use) and the raw weights as ``train_model`` (what a
+    resumed run continues). None = off."""
 
 
 _SECTIONS = {

@@ -42,5 +42,6 @@ def test_measure_machine_times_the_three_paths_on_one_epoch(tmp_path):
     assert per["after+cache, torchrun"]["batch_size_per_process"] == 1
     fastest = min(per["after+cache"]["mean_s"], per["after+cache, torchrun"]["mean_s"])
     assert out["ratio"] == pytest.approx(per["before"]["mean_s"] / fastest)
+    assert per[out["fastest"]]["mean_s"] == fastest
     with pytest.raises(ValueError, match="divide"):
         measure_machine(tmp_path / "train", processes=3, rounds=1)
