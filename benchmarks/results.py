@@ -78,6 +78,7 @@ __all__ = [
     "run_results",
     "render_page",
     "check_claims",
+    "paired_difference",
 ]
 
 SECTIONS = ("4dmatch", "4dlomatch", "cactus", "moose", "template")
@@ -1084,11 +1085,15 @@ def check_claims(results: dict) -> list[str]:
                 if a is not None and b is not None:
                     lines.append(f"{what} {metric} > oneshot {metric} on {name}: {'yes' if a > b else 'no'} "
                                  f"({a:.2f} vs {b:.2f})")
-        fifty = _summary(sections, name, "matcher", "diffpcr_s50")
-        if fifty.get("IR") is not None and ref.get("IR") is not None:
-            ok = fifty["IR"] >= ref["IR"] - 1.0
-            lines.append(f"diffpcr S=50 IR not lower than S={s} by more than 1 point on {name}: "
-                         f"{'yes' if ok else 'no'} ({fifty['IR']:.2f} vs {ref['IR']:.2f})")
+        for suffix, what in (("", ""), ("_backbone", ", backbone init")):
+            for metric in ("IR", "NFMR"):
+                diff = paired_difference(sections[name]["matcher"], f"diffpcr_s50{suffix}", f"diffpcr_s{s}{suffix}",
+                                         metric)
+                if diff is not None:
+                    mean, se, n = diff
+                    lines.append(f"diffpcr(S=50{what}) {metric} not below S={s} by more than one standard error on "
+                                 f"{name}: {'yes' if mean >= -se else 'no'} (difference {mean:+.2f} ±{se:.2f} over "
+                                 f"{n} pairs)")
         for key, what in ((f"diffpcr_s{s}_backbone", "backbone init"), (f"diffpcr_s{s}_eta1", "η=1"),
                           (f"diffpcr_s{s}_no_t", "no timestep conditioning")):
             other = _summary(sections, name, "matcher", key)
@@ -1106,6 +1111,22 @@ def check_claims(results: dict) -> list[str]:
         lines += [f"template fitting, {c['check']}: {'yes' if c['ok'] else 'no'}"
                   for c in template["template"].get("checks", [])]
     return lines
+
+
+def paired_difference(table: dict, a: str, b: str, metric: str) -> Optional[tuple[float, float, int]]:
+    """(mean, standard error, n) of ``metric`` of setting ``a`` minus setting ``b`` over the pairs where both rows of
+    ``table`` (a section's ``matcher`` or ``pipeline``) succeeded with a finite value; None below two such pairs.
+    Paired, so the spread between pairs that both settings share is not counted against the difference."""
+    def by_pair(setting: str) -> dict:
+        return {r["pair"]: float(r[metric]) for r in table.get("rows") or []
+                if r.get("setting") == setting and r.get("status") == "ok" and isinstance(r.get(metric), (int, float))
+                and math.isfinite(float(r[metric]))}
+
+    first, second = by_pair(a), by_pair(b)
+    diffs = [first[p] - second[p] for p in first if p in second]
+    if len(diffs) < 2:
+        return None
+    return statistics.fmean(diffs), statistics.stdev(diffs) / math.sqrt(len(diffs)), len(diffs)
 
 
 def _pipeline_claims(sections: dict, name: str, key: str, relation: str, unit: str, digits: int,

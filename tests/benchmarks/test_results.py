@@ -17,7 +17,7 @@ import torch
 
 from diffpcr.model import save_checkpoint
 from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs, check_claims,
-                                matcher_settings, render_page, selection_record)
+                                matcher_settings, paired_difference, render_page, selection_record)
 from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
@@ -347,12 +347,37 @@ def test_claims_follow_the_numbers():
     claims = check_claims(results)
     assert f"diffpcr(S={s}) IR > oneshot IR on 4dmatch: yes (55.00 vs 50.00)" in claims
     assert f"diffpcr(S={s}) NFMR > oneshot NFMR on 4dmatch: no (58.00 vs 60.00)" in claims
-    assert any(c.startswith("diffpcr S=50 IR not lower than S=20 by more than 1 point on 4dmatch: no") for c in claims)
+    assert not any("S=50" in c for c in claims)  # no per-pair rows: no paired difference, so no claim
+    # S=50 against S=20 on the same three pairs: IR lower by 1.5 ± 0.5 points (paired), NFMR higher
+    rows = [{"setting": k, "pair": f"p{i}", "status": "ok", "IR": ir, "NFMR": nfmr}
+            for i, (a, b) in enumerate(((55.0, 54.0), (50.0, 48.0), (60.0, 57.5)))
+            for k, ir, nfmr in ((f"diffpcr_s{s}", a, 40.0), ("diffpcr_s50", b, 41.0))]
+    results["sections"]["4dmatch"]["matcher"]["rows"] = rows
+    claims = check_claims(results)
+    assert f"diffpcr(S=50) IR not below S={s} by more than one standard error on 4dmatch: no " \
+           "(difference -1.83 ±0.44 over 3 pairs)" in claims
+    assert f"diffpcr(S=50) NFMR not below S={s} by more than one standard error on 4dmatch: yes " \
+           "(difference +1.00 ±0.00 over 3 pairs)" in claims
     assert any(c.startswith("diffpcr+NDP EPE < none+ndp, oneshot+ndp, cpd on 4dmatch: yes") for c in claims)
     assert any(c.startswith("diffpcr+NDP AccR > none+ndp, oneshot+ndp, cpd on 4dmatch: no") for c in claims)
     # a missing number leaves its claim out instead of guessing
     del results["sections"]["4dmatch"]["pipeline"]["summary"]["diffpcr+ndp"]
     assert not any("NDP EPE" in c for c in check_claims(results))
+
+
+def test_paired_difference_against_its_slow_twin():
+    rng = np.random.default_rng(3)
+    values = {k: rng.uniform(0, 100, 6) for k in ("a", "b")}
+    rows = [{"setting": k, "pair": f"p{i}", "status": "ok", "IR": float(v[i])} for k, v in values.items()
+            for i in range(6)]
+    rows[0]["status"] = "error"  # a's first pair failed: that pair is left out of both
+    rows.append({"setting": "b", "pair": "only-b", "status": "ok", "IR": 1.0})  # unpaired: left out
+    mean, se, n = paired_difference({"rows": rows}, "a", "b", "IR")
+    d = values["a"][1:] - values["b"][1:]
+    assert n == 5
+    assert mean == pytest.approx(d.mean(), abs=1e-12)
+    assert se == pytest.approx(d.std(ddof=1) / np.sqrt(5), abs=1e-12)
+    assert paired_difference({"rows": rows[:7]}, "a", "b", "IR") is None  # one paired row
 
 
 def test_render_page_is_pure_and_says_when_nothing_ran():
