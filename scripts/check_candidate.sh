@@ -129,7 +129,7 @@ if wanted tables && done_or_run tables; then
 fi
 if wanted results && done_or_run results; then
   nonrigid bench --results --testdata "$TESTDATA" --weights "$WEIGHTS" --data-4dmatch "$DATA/s4dm" \
-    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20 --cactus-pairs "$CACTUS_PAIRS" --out "$STAGE/docs" --cache "$STAGE/results_cache"
+    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20,50 --cactus-pairs "$CACTUS_PAIRS" --out "$STAGE/docs" --cache "$STAGE/results_cache"
   mark results
 fi
 if wanted large && done_or_run large; then
