@@ -650,15 +650,24 @@ SE_KEYS = ("EPE", "AccR", "IR", "NFMR", "chamfer_after", "reference_median", "re
 """The figures the page gives with their standard error over pairs."""
 
 
+def _finite(value) -> bool:
+    """Whether a row's value is a finite number (not a flag, a string or None): what means and standard errors use."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(float(value))
+
+
+def _standard_error(values: list[float]) -> float:
+    """Sample standard deviation / √n (n ≥ 2)."""
+    return statistics.stdev(values) / math.sqrt(len(values))
+
+
 def _standard_errors(rows: list[dict]) -> dict:
     """{key: sample standard deviation / √n over the rows with a finite value} for :data:`SE_KEYS`, where at
     least two rows have one (the same rows the means average)."""
     out = {}
     for key in SE_KEYS:
-        values = [float(r[key]) for r in rows if isinstance(r.get(key), (int, float)) and not isinstance(r.get(key), bool)
-                  and math.isfinite(float(r[key]))]
+        values = [float(r[key]) for r in rows if _finite(r.get(key))]
         if len(values) >= 2:
-            out[key] = statistics.stdev(values) / math.sqrt(len(values))
+            out[key] = _standard_error(values)
     return out
 
 
@@ -1119,14 +1128,13 @@ def paired_difference(table: dict, a: str, b: str, metric: str) -> Optional[tupl
     Paired, so the spread between pairs that both settings share is not counted against the difference."""
     def by_pair(setting: str) -> dict:
         return {r["pair"]: float(r[metric]) for r in table.get("rows") or []
-                if r.get("setting") == setting and r.get("status") == "ok" and isinstance(r.get(metric), (int, float))
-                and math.isfinite(float(r[metric]))}
+                if r.get("setting") == setting and r.get("status") == "ok" and _finite(r.get(metric))}
 
     first, second = by_pair(a), by_pair(b)
     diffs = [first[p] - second[p] for p in first if p in second]
     if len(diffs) < 2:
         return None
-    return statistics.fmean(diffs), statistics.stdev(diffs) / math.sqrt(len(diffs)), len(diffs)
+    return statistics.fmean(diffs), _standard_error(diffs), len(diffs)
 
 
 def _pipeline_claims(sections: dict, name: str, key: str, relation: str, unit: str, digits: int,

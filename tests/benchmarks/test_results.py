@@ -348,7 +348,7 @@ def test_claims_follow_the_numbers():
     assert f"diffpcr(S={s}) IR > oneshot IR on 4dmatch: yes (55.00 vs 50.00)" in claims
     assert f"diffpcr(S={s}) NFMR > oneshot NFMR on 4dmatch: no (58.00 vs 60.00)" in claims
     assert not any("S=50" in c for c in claims)  # no per-pair rows: no paired difference, so no claim
-    # S=50 against S=20 on the same three pairs: IR lower by 1.5 ± 0.5 points (paired), NFMR higher
+    # S=50 against S=20 on the same three pairs: IR lower by 1, 2 and 2.5 points (paired), NFMR 1 point higher
     rows = [{"setting": k, "pair": f"p{i}", "status": "ok", "IR": ir, "NFMR": nfmr}
             for i, (a, b) in enumerate(((55.0, 54.0), (50.0, 48.0), (60.0, 57.5)))
             for k, ir, nfmr in ((f"diffpcr_s{s}", a, 40.0), ("diffpcr_s50", b, 41.0))]
