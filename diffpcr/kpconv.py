@@ -42,11 +42,13 @@ from torch import nn
 from .config import BackboneConfig
 
 __all__ = [
+    "RowGroups",
     "Segments",
     "kernel_disposition",
     "kernel_influence",
     "kpconv",
     "max_pool",
+    "row_groups",
     "nearest_upsample",
     "KPConv",
     "Norm",
@@ -56,6 +58,8 @@ __all__ = [
 ]
 
 _NORMALISATIONS = ("positive_count", "valid_count", "none")
+# Constant unit input features skip the gather (``kpconv``); off only to time the code before it (benchmarks.train).
+UNIT_FEATURE_SHORTCUT = True
 _NORMS = ("instance_stack", "instance_cloud", "batch", "group", "none")
 
 # Repulsion energy of the kernel disposition: Σ_{i<j} 1/d_ij + (ATTRACTION / 2) Σ |x_i|², the potential whose
@@ -68,6 +72,22 @@ class Segments(NamedTuple):
     """Cloud membership of the rows of one level: the rows are stacked cloud after cloud, ``lengths[c]`` rows each."""
 
     lengths: tuple[int, ...]
+
+
+class RowGroups(NamedTuple):
+    """The query rows of one neighbour matrix in groups of similar width, each group's columns cut after its last
+    non-shadow slot (:func:`row_groups`). The cut columns hold shadows only, which contribute exact zeros, so a
+    convolution over the groups is the convolution over the whole matrix with less work.
+
+    Fields:
+        rows: one (n_g,) int64 tensor of query rows per group.
+        neighbours: one (n_g, w_g) int64 tensor per group: ``neighbours[rows, :w_g]``.
+        inverse: (n,) int64, the position of each query row in the concatenation of the groups.
+    """
+
+    rows: tuple[torch.Tensor, ...]
+    neighbours: tuple[torch.Tensor, ...]
+    inverse: torch.Tensor
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -146,6 +166,39 @@ def _chunk_rows(width: int, per_slot: int, extra: int, max_elements: int) -> int
     return max(1, int(max_elements) // max(1, width * per_slot + extra))
 
 
+def row_groups(neighbours: torch.Tensor, num_supports: int, *, max_groups: int = 6, min_rows: int = 512,
+               min_saving: float = 0.1) -> RowGroups | None:
+    """Group the rows of ``neighbours`` by their last non-shadow slot, widest first, in at most ``max_groups`` groups
+    of equal size (at least ``min_rows`` rows each), each cut to its widest row.
+
+    Radius neighbours are sorted by distance, so a row's shadows (index ``num_supports``) come last, and rows are
+    80 % full on average at the first level of the ``small`` preset: cutting the shadow columns removes a fifth of
+    the gather, product and scatter of every convolution and of the kernel influences. Any matrix is grouped
+    exactly: a row keeps every column up to its last non-shadow slot.
+
+    Returns None when grouping would not pay: one group, or fewer than ``min_saving`` of the slots cut.
+    """
+    _check_neighbours(neighbours, num_supports, "neighbours")
+    num_q, width = neighbours.shape
+    groups = min(int(max_groups), num_q // max(1, int(min_rows)))
+    if groups < 2 or width == 0:
+        return None
+    with torch.no_grad():
+        slots = torch.arange(1, width + 1, device=neighbours.device).expand(num_q, width)
+        last = torch.where(neighbours < num_supports, slots, 0).amax(dim=1)  # (n,) columns each row needs
+        order = torch.argsort(last, descending=True, stable=True)
+        bounds = [num_q * g // groups for g in range(groups + 1)]
+        widths = last[order[bounds[:-1]]].tolist()
+        kept = sum(w * (hi - lo) for w, lo, hi in zip(widths, bounds[:-1], bounds[1:]))
+        if kept > (1.0 - float(min_saving)) * num_q * width:
+            return None
+        rows = tuple(order[lo:hi] for lo, hi in zip(bounds[:-1], bounds[1:]))
+        cut = tuple(neighbours.index_select(0, r)[:, :w] for r, w in zip(rows, widths))
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(num_q, device=order.device)
+    return RowGroups(rows, cut, inverse)
+
+
 def kernel_influence(
     query_points: torch.Tensor,
     support_points: torch.Tensor,
@@ -155,7 +208,8 @@ def kernel_influence(
     *,
     shadow_distance: float = 1e6,
     max_gather_elements: int = 2**25,
-) -> torch.Tensor:
+    groups: RowGroups | None = None,
+) -> torch.Tensor | tuple[torch.Tensor, ...]:
     """Linear kernel-point influences max(0, 1 − ‖(y_j − x_i) − x̃_k‖/σ) of every neighbour slot (no gradient).
 
     Args:
@@ -163,35 +217,46 @@ def kernel_influence(
         kernel_points: (P, 3) offsets; extent: σ (metres).
         shadow_distance: coordinate of the appended shadow point (its influence is exactly 0).
         max_gather_elements: chunk bound on the (c·K, P) intermediates.
+        groups: :func:`row_groups` of ``neighbours``, or None.
 
     Returns:
-        (n, K, P) influences in the supports' dtype.
+        (n, K, P) influences in the supports' dtype; with ``groups``, one (n_g, w_g, P) tensor per group, the
+        influences of its rows and kept columns.
     """
     _check_geometry(query_points, support_points, neighbours)
-    num_q, width = neighbours.shape
-    num_kp = kernel_points.shape[0]
     with torch.no_grad():
-        # ‖(y_j − x_i) − x̃_k‖ by direct differences (torch.cdist without the ‖a‖² − 2a·b + ‖b‖² expansion), in
-        # the points' dtype: no cancellation, so d = 0 (the self-neighbour on the centre kernel point) is exactly
-        # 0 and every influence is within float rounding of the float64 value; y_j − x_i of two nearby float32
-        # coordinates is exact (Sterbenz). Fused, it is several times cheaper than float64 intermediates.
         dtype = support_points.dtype
         kp = kernel_points.detach().to(dtype=dtype, device=support_points.device)
         shadow_pt = support_points.new_full((1, support_points.shape[1]), float(shadow_distance))
         s_pad = torch.cat([support_points.detach(), shadow_pt])
         q_all = query_points.detach().to(dtype)
-        chunk = _chunk_rows(width, 2 * num_kp + 8, 0, max_gather_elements)
-        out = []
-        for start in range(0, num_q, chunk):
-            nbr = neighbours[start:start + chunk]
-            rel = (s_pad.index_select(0, nbr.reshape(-1)).view(-1, width, 3)
-                   - q_all[start:start + chunk, None, :]).reshape(-1, 3)  # (c·K, 3)
-            dist = torch.cdist(rel, kp, compute_mode="donot_use_mm_for_euclid_dist")  # (c·K, P)
-            infl = dist.mul_(-1.0 / extent).add_(1.0).clamp_min_(0.0)
-            out.append(infl.view(nbr.shape[0], width, num_kp))
-        if not out:
-            return support_points.new_zeros(0, width, num_kp)
-        return out[0] if len(out) == 1 else torch.cat(out)
+        if groups is None:
+            return _influence_rows(q_all, s_pad, neighbours, kp, extent, max_gather_elements)
+        return tuple(_influence_rows(q_all.index_select(0, rows), s_pad, nbr, kp, extent, max_gather_elements)
+                     for rows, nbr in zip(groups.rows, groups.neighbours))
+
+
+def _influence_rows(queries: torch.Tensor, s_pad: torch.Tensor, neighbours: torch.Tensor, kp: torch.Tensor,
+                    extent: float, max_gather_elements: int) -> torch.Tensor:
+    """(n, K, P) influences of the rows of ``neighbours`` (indices into the shadow-padded supports ``s_pad``)."""
+    num_q, width = neighbours.shape
+    num_kp = kp.shape[0]
+    if num_q == 0 or width == 0:
+        return s_pad.new_zeros(num_q, width, num_kp)
+    # ‖(y_j − x_i) − x̃_k‖ by direct differences (torch.cdist without the ‖a‖² − 2a·b + ‖b‖² expansion), in the
+    # points' dtype: no cancellation, so d = 0 (the self-neighbour on the centre kernel point) is exactly 0 and
+    # every influence is within float rounding of the float64 value; y_j − x_i of two nearby float32 coordinates is
+    # exact (Sterbenz). Fused, it is several times cheaper than float64 intermediates.
+    chunk = _chunk_rows(width, 2 * num_kp + 8, 0, max_gather_elements)
+    out = []
+    for start in range(0, num_q, chunk):
+        nbr = neighbours[start:start + chunk]
+        rel = (s_pad.index_select(0, nbr.reshape(-1)).view(-1, width, 3)
+               - queries[start:start + chunk, None, :]).reshape(-1, 3)  # (c·K, 3)
+        dist = torch.cdist(rel, kp, compute_mode="donot_use_mm_for_euclid_dist")  # (c·K, P)
+        infl = dist.mul_(-1.0 / extent).add_(1.0).clamp_min_(0.0)
+        out.append(infl.view(nbr.shape[0], width, num_kp))
+    return out[0] if len(out) == 1 else torch.cat(out)
 
 
 def kpconv(
@@ -206,7 +271,8 @@ def kpconv(
     normalisation: str = "positive_count",
     shadow_distance: float = 1e6,
     max_gather_elements: int = 2**25,
-    influence: torch.Tensor | None = None,
+    influence: torch.Tensor | tuple[torch.Tensor, ...] | None = None,
+    groups: RowGroups | None = None,
 ) -> torch.Tensor:
     """Rigid kernel point convolution with linear influence and sum aggregation.
 
@@ -222,8 +288,10 @@ def kpconv(
             > 0, at least 1), "valid_count" (by the non-shadow count, at least 1) or "none".
         shadow_distance: coordinate of the appended shadow point.
         max_gather_elements: queries are processed in chunks whose gathered tensors stay below this size.
-        influence: (n, K, P) precomputed ``kernel_influence`` of the same geometry (shared by the convolutions of
-            one level that use the same neighbours and kernel), or None to compute it here.
+        influence: precomputed ``kernel_influence`` of the same geometry and ``groups`` (shared by the convolutions
+            of one level that use the same neighbours and kernel), or None to compute it here.
+        groups: :func:`row_groups` of ``neighbours``: the same result (to float rounding) from the shadow-free
+            columns only, or None for the whole matrix.
 
     Returns:
         (n, O) output features (gradients flow to ``features`` and ``weights``, not to the positions).
@@ -238,18 +306,41 @@ def kpconv(
     if normalisation not in _NORMALISATIONS:
         raise ValueError(f"normalisation must be one of {_NORMALISATIONS}, got {normalisation!r}")
     num_q, width = neighbours.shape
+    parts = groups.neighbours if groups is not None else (neighbours,)
     if influence is None:
         influence = kernel_influence(query_points, support_points, neighbours, kernel_points, extent,
-                                     shadow_distance=shadow_distance, max_gather_elements=max_gather_elements)
-    elif influence.shape != (num_q, width, num_kp):
-        raise ValueError(f"influence must be {(num_q, width, num_kp)}, got {tuple(influence.shape)}")
+                                     shadow_distance=shadow_distance, max_gather_elements=max_gather_elements,
+                                     groups=groups)
+    influences = influence if groups is not None else (influence,)
+    if not isinstance(influences, tuple) or len(influences) != len(parts) or any(
+            not isinstance(i, torch.Tensor) or i.shape != (*nbr.shape, num_kp) for i, nbr in zip(influences, parts)):
+        shapes = [tuple(nbr.shape) + (num_kp,) for nbr in parts]
+        raise ValueError(f"influence must be {shapes[0] if groups is None else shapes}, got "
+                         f"{tuple(influence.shape) if isinstance(influence, torch.Tensor) else type(influence)}")
     if num_q == 0:
         return features.new_zeros(0, out_ch)
 
     m = support_points.shape[0]
     x_pad = torch.cat([features, features.new_zeros(1, in_ch)])  # zero row for the shadow slots
-    influence_t = influence.to(features.dtype).transpose(1, 2)  # (n, P, K)
     w_flat = weights.reshape(num_kp * in_ch, out_ch)
+    # Constant unit features (the backbone's input, §R1) need no gather: Σ_j h_ijk · 1 over the non-shadow slots is
+    # the influence summed over the slots, since a shadow's influence is exactly 0.
+    ones = UNIT_FEATURE_SHORTCUT and in_ch == 1 and not features.requires_grad and bool((features == 1).all())
+    chunk = _chunk_rows(width, in_ch, num_kp * in_ch, max_gather_elements)
+    outputs = []
+    for nbr_all, infl_all in zip(parts, influences):
+        for start in range(0, nbr_all.shape[0], chunk):
+            infl = infl_all[start:start + chunk].to(features.dtype)
+            if ones:
+                weighted = infl.sum(dim=1)  # (c, P)
+            else:
+                nbr = nbr_all[start:start + chunk]
+                neighbour_x = x_pad.index_select(0, nbr.reshape(-1)).view(nbr.shape[0], nbr.shape[1], in_ch)
+                weighted = torch.bmm(infl.transpose(1, 2), neighbour_x)  # (c, P, C)
+            outputs.append(weighted.reshape(-1, num_kp * in_ch) @ w_flat)  # (c, O)
+    out = outputs[0] if len(outputs) == 1 else torch.cat(outputs)
+    if groups is not None:
+        out = out.index_select(0, groups.inverse)
     count = None
     if normalisation == "positive_count":
         # Row sums of the gathered features are the row sums of x: count the rows with a positive sum.
@@ -257,16 +348,6 @@ def kpconv(
         count = positive[neighbours].sum(dim=1)
     elif normalisation == "valid_count":
         count = (neighbours < m).sum(dim=1)
-
-    chunk = _chunk_rows(width, in_ch, num_kp * in_ch, max_gather_elements)
-    outputs = []
-    for start in range(0, num_q, chunk):
-        rows = slice(start, start + chunk)
-        nbr = neighbours[rows]
-        neighbour_x = x_pad.index_select(0, nbr.reshape(-1)).view(nbr.shape[0], width, in_ch)  # (c, K, C)
-        weighted = torch.bmm(influence_t[rows], neighbour_x)  # (c, P, C)
-        outputs.append(weighted.reshape(-1, num_kp * in_ch) @ w_flat)  # (c, O)
-    out = outputs[0] if len(outputs) == 1 else torch.cat(outputs)
     if count is not None:
         out = out / count.clamp_min(1).unsqueeze(1).to(out.dtype)
     return out
@@ -348,20 +429,25 @@ class KPConv(nn.Module):
         """(n, 3), (m, 3), (n, K) int64, (m, C) -> (n, O).
 
         ``cache``: a dict kept for one forward pass; convolutions with the same geometry (neighbour matrix, query
-        and support tensors, extent, kernel point values) reuse one ``kernel_influence``.
+        and support tensors, extent, kernel point values) reuse one :func:`row_groups` and one ``kernel_influence``.
+        Without it the convolution runs on the whole neighbour matrix.
         """
-        influence = None
+        influence = groups = None
         if cache is not None:
+            group_key = ("row_groups", id(neighbours), support_points.shape[0])
+            if group_key not in cache:
+                cache[group_key] = row_groups(neighbours, support_points.shape[0])
+            groups = cache[group_key]
             key = (id(neighbours), id(query_points), id(support_points), self.extent, self._kernel_key())
             influence = cache.get(key)
             if influence is None:
                 influence = kernel_influence(query_points, support_points, neighbours, self.kernel_points,
                                              self.extent, shadow_distance=self.shadow_distance,
-                                             max_gather_elements=self.max_gather_elements)
+                                             max_gather_elements=self.max_gather_elements, groups=groups)
                 cache[key] = influence
         return kpconv(query_points, support_points, neighbours, features, self.kernel_points, self.weights,
                       self.extent, normalisation=self.normalisation, shadow_distance=self.shadow_distance,
-                      max_gather_elements=self.max_gather_elements, influence=influence)
+                      max_gather_elements=self.max_gather_elements, influence=influence, groups=groups)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}->{self.out_channels}, radius={self.radius:.4g}, extent={self.extent:.4g}, "

@@ -20,6 +20,7 @@ from diffpcr.kpconv import (
     kpconv,
     max_pool,
     nearest_upsample,
+    row_groups,
 )
 from diffpcr.preprocess import radius_neighbours
 
@@ -198,10 +199,100 @@ def test_kpconv_module_cache_gives_identical_output():
     x = torch.randn(s.shape[0], 4, generator=gen, dtype=torch.float64)
     cache: dict = {}
     ya, yb = conv_a(q, s, nbr, x, cache), conv_b(q, s, nbr, x, cache)
-    assert len(cache) == 1  # one influence tensor shared by both layers (same geometry, same kernel values)
+
+    def influences():
+        return [key for key in cache if key[0] != "row_groups"]
+
+    assert len(influences()) == 1  # one influence tensor shared by both layers (same geometry, same kernel values)
     assert torch.equal(ya, conv_a(q, s, nbr, x)) and torch.equal(yb, conv_b(q, s, nbr, x))
     # a layer whose kernel points differ (e.g. loaded from a checkpoint) gets its own entry
     with torch.no_grad():
         conv_b.kernel_points.mul_(0.9)
     conv_b(q, s, nbr, x, cache)
-    assert len(cache) == 2
+    assert len(influences()) == 2
+
+
+def _ragged(seed=0, n_s=400, n_q=300, dl=0.05, k=40):
+    """A geometry whose rows have very different neighbour counts (a dense cluster and a sparse spread)."""
+    gen = torch.Generator().manual_seed(seed)
+    dense = torch.rand(n_s // 2, 3, generator=gen, dtype=torch.float64) * 0.15
+    sparse = torch.rand(n_s - n_s // 2, 3, generator=gen, dtype=torch.float64) * 1.0
+    s = torch.cat([dense, sparse])
+    q = s[torch.randperm(n_s, generator=gen)[:n_q]]
+    nbr = radius_neighbours(q, s, torch.tensor([n_q]), torch.tensor([n_s]), 2.5 * dl, k, "float64")
+    return q, s, nbr, gen
+
+
+def test_row_groups_cut_only_shadow_columns_and_invert_their_order():
+    m = 9
+    nbr = torch.tensor([[0, 1, 2, 3], [4, m, m, m], [5, 6, m, m], [m, m, m, m], [7, m, 8, m], [1, 2, 3, m]])
+    groups = row_groups(nbr, m, max_groups=3, min_rows=2, min_saving=0.0)
+    assert groups is not None and len(groups.rows) == 3
+    # the slow twin: each row's columns up to its last non-shadow slot, widest rows first (stable)
+    last = [max([c + 1 for c in range(4) if int(nbr[i, c]) < m], default=0) for i in range(6)]
+    order = sorted(range(6), key=lambda i: -last[i])
+    assert torch.cat(groups.rows).tolist() == order
+    for rows, cut in zip(groups.rows, groups.neighbours):
+        width = max(last[i] for i in rows.tolist())
+        assert cut.shape == (rows.numel(), width)
+        assert torch.equal(cut, nbr[rows, :width])
+        assert bool((nbr[rows, width:] == m).all())  # what is cut is shadows only (row 4 keeps its inner shadow)
+    assert torch.equal(torch.cat(groups.rows)[groups.inverse], torch.arange(6))
+    # not worth it: full rows, too few rows for two groups, or less saved than asked
+    full = torch.arange(8).view(4, 2)
+    assert row_groups(full, m, min_rows=1) is None
+    assert row_groups(nbr, m, min_rows=4) is None
+    assert row_groups(nbr, m, max_groups=3, min_rows=2, min_saving=0.9) is None
+
+
+@pytest.mark.parametrize("normalisation", ["positive_count", "valid_count", "none"])
+def test_kpconv_over_row_groups_equals_the_whole_matrix(normalisation):
+    q, s, nbr, gen = _ragged()
+    groups = row_groups(nbr, s.shape[0], max_groups=4, min_rows=50)
+    assert groups is not None and len(groups.rows) == 4
+    kp = kernel_disposition(15, 0.125)
+    x = torch.randn(s.shape[0], 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(15, 5, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    whole = kpconv(q, s, nbr, x, kp, w, 0.1, normalisation=normalisation)
+    grouped = kpconv(q, s, nbr, x, kp, w, 0.1, normalisation=normalisation, groups=groups,
+                     max_gather_elements=2000)  # several chunks per group
+    assert (whole - grouped).abs().max() < 1e-12
+    probe = torch.randn(whole.shape, generator=gen, dtype=torch.float64)
+    g_whole = torch.autograd.grad((whole * probe).sum(), (x, w))
+    g_grouped = torch.autograd.grad((grouped * probe).sum(), (x, w))
+    for a, b in zip(g_whole, g_grouped):
+        assert (a - b).abs().max() < 1e-12
+    # the grouped influences are the whole matrix's, row by row and column by column
+    infl = kernel_influence(q, s, nbr, kp, 0.1)
+    for rows, cut, part in zip(groups.rows, groups.neighbours, kernel_influence(q, s, nbr, kp, 0.1, groups=groups)):
+        assert torch.equal(part, infl[rows, :cut.shape[1]])
+    with pytest.raises(ValueError, match="influence must be"):
+        kpconv(q, s, nbr, x, kp, w, 0.1, groups=groups, influence=infl)
+
+
+def test_kpconv_of_unit_features_matches_loop_twin():
+    q, s, nbr, gen = geometry(seed=3)
+    kp = kernel_disposition(15, 0.125).double()
+    w = torch.randn(15, 1, 4, generator=gen, dtype=torch.float64)
+    ones = torch.ones(s.shape[0], 1, dtype=torch.float64)
+    for normalisation in ("positive_count", "valid_count", "none"):
+        got = kpconv(q, s, nbr, ones, kp, w, 0.1, normalisation=normalisation)
+        assert (got - slow_kpconv(q, s, nbr, ones, kp, w, 0.1, normalisation)).abs().max() < 1e-12
+    # the weights still get their gradient
+    w.requires_grad_(True)
+    (kpconv(q, s, nbr, ones, kp, w, 0.1) ** 2).sum().backward()
+    assert w.grad is not None and w.grad.abs().sum() > 0
+
+
+def test_kpconv_module_cache_groups_rows_with_the_same_output():
+    gen = torch.Generator().manual_seed(2)
+    s = torch.rand(3000, 3, generator=gen, dtype=torch.float64) ** 3  # dense near the origin, sparse far out
+    q = s
+    nbr = radius_neighbours(q, s, torch.tensor([3000]), torch.tensor([3000]), 0.125, 40, "float64")
+    conv = KPConv(4, 6, 0.125, 0.1, _cfg()).double()
+    x = torch.randn(s.shape[0], 4, generator=gen, dtype=torch.float64)
+    cache: dict = {}
+    got = conv(q, s, nbr, x, cache)
+    groups = cache[("row_groups", id(nbr), s.shape[0])]
+    assert groups is not None and len(groups.rows) >= 2  # 3000 rows, 78 % full
+    assert (got - conv(q, s, nbr, x)).abs().max() < 1e-12
