@@ -120,16 +120,21 @@ def _instrumented(model, optimizer, clock: _Clock):
 
 PATHS = ("before", "after", "after+cache")
 """The training paths a measurement compares: the code before the throughput work ("before": float64 kernel
-influences, the amax max-pool, the lexsort neighbour order, every upsample level searched), the default path
+influences, the amax max-pool, the lexsort neighbour order, every upsample level searched, no row groups, the input
+convolution by gather and bmm, Adam and the gradient clipping by their loops over the parameters, and glibc's
+default allocator: the harness never calls
+``diffpcr.train.keep_freed_memory``, which ``nonrigid train`` does), the default path
 now ("after"), and that path with ``train.cache_preprocessing`` ("after+cache", its cache filled beforehand: the
 steady state from the second epoch on)."""
 
 
 def _legacy_influence(query_points, support_points, neighbours, kernel_points, extent, *, shadow_distance=1e6,
-                      max_gather_elements=2**25):
-    """``kpconv.kernel_influence`` as it was: one float64 (c·K, 5) @ (5, P) product per chunk."""
+                      max_gather_elements=2**25, groups=None):
+    """``kpconv.kernel_influence`` as it was: one float64 (c·K, 5) @ (5, P) product per chunk (no row groups)."""
     from diffpcr.kpconv import _chunk_rows
 
+    if groups is not None:
+        raise ValueError("the code before had no row groups")
     num_q, width = neighbours.shape
     num_kp = kernel_points.shape[0]
     with torch.no_grad():
@@ -174,10 +179,13 @@ def _path(name: str):
     import diffpcr.data as data_module
     import diffpcr.kpconv as kpconv
     import diffpcr.preprocess as preprocess
+    import diffpcr.train as train_module
 
     swaps = []
     if name == "before":
         swaps = [(kpconv, "kernel_influence", _legacy_influence), (kpconv, "max_pool", _legacy_max_pool),
+                 (kpconv, "row_groups", lambda *args, **kwargs: None), (kpconv, "UNIT_FEATURE_SHORTCUT", False),
+                 (train_module, "_fused_ok", lambda params: False),
                  (preprocess, "_sort_by_distance_then_index", _legacy_sort),
                  (data_module, "used_upsample_levels", lambda cfg: None)]
     saved = [(mod, attr, getattr(mod, attr)) for mod, attr, _ in swaps]
@@ -221,7 +229,8 @@ class _Runner:
         self.name, self.cfg = name, cfg
         self.dataset = FourDMatchPairs(root, cfg, augment=True, seed=cfg.train.seed,
                                        cache_preprocessing=name.endswith("+cache"))
-        self.model, self.optimizer, _ = build_training(cfg, torch.device("cpu"))
+        with _path(name):  # the optimiser of the path's code
+            self.model, self.optimizer, _ = build_training(cfg, torch.device("cpu"))
         self.model.train()
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.clip = float(cfg.train.grad_clip_norm or float("inf"))

@@ -44,6 +44,7 @@
 
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
 
@@ -92,6 +93,7 @@ class TrainOptions:
             no optimiser: candidates for the export's gate and for ``python -m diffpcr.average``).
         progress: a tqdm bar on rank 0.
         threads: torch threads of the training process (None: torch's default); loader workers use one each.
+        keep_freed_memory: have the C library keep freed memory for the next step (:func:`keep_freed_memory`).
         eval: how validation scores the matches: the ``eval`` section of ``nonrigid run``/``eval``
             (``nonrigid.pipeline.EvalConfig``; ``--set eval.match_thresh=...``). None: the settings the resumed
             checkpoint recorded, else the pipeline's defaults.
@@ -112,6 +114,7 @@ class TrainOptions:
     progress: bool = True
     eval: Optional[EvalConfig] = None
     threads: Optional[int] = None
+    keep_freed_memory: bool = True
     init_weights: Optional[Path] = None
     resume_schedule: bool = False
 
@@ -152,13 +155,24 @@ def init_distributed(device: str) -> DistInfo:
 
 
 def build_optimizer(model: torch.nn.Module, cfg) -> torch.optim.Optimizer:
-    """SGD(lr, momentum, weight_decay) or Adam(lr, betas, weight_decay) from a ``TrainConfig``."""
+    """SGD(lr, momentum, weight_decay) or Adam(lr, betas, weight_decay) from a ``TrainConfig``.
+
+    Adam uses torch's fused kernel (one pass over all parameters instead of a loop over 131 tensors; 4x faster
+    on this CPU for the ``small`` preset, the same update to float rounding)."""
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     if cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.adam_betas), weight_decay=cfg.weight_decay)
+        return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.adam_betas), weight_decay=cfg.weight_decay,
+                                fused=_fused_ok(params))
     raise ValueError(f"train.optimizer must be 'sgd' or 'adam', got {cfg.optimizer!r}")
+
+
+def _fused_ok(params: list) -> bool:
+    """Whether torch's fused Adam takes these parameters: floating point, all on one CPU or CUDA device."""
+    devices = {p.device for p in params}
+    return (len(devices) == 1 and next(iter(devices)).type in ("cpu", "cuda")
+            and all(p.dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64) for p in params))
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg) -> torch.optim.lr_scheduler.ExponentialLR:
@@ -462,6 +476,13 @@ def resume_training(ckpt, model: DiffPCR, optimizer: torch.optim.Optimizer, sche
     model.load_state_dict(ckpt.payload["train_model"] if "train_model" in ckpt.payload else ckpt.model_state)
     if ckpt.payload.get("optimizer") is not None:
         optimizer.load_state_dict(ckpt.payload["optimizer"])
+        if optimizer.defaults.get("fused"):  # a checkpoint saved before the fused kernel would keep its loop
+            for group in optimizer.param_groups:
+                group["fused"] = True
+                for p in group["params"]:  # the fused kernel reads its step counts on the parameters' device
+                    step = optimizer.state.get(p, {}).get("step")
+                    if isinstance(step, torch.Tensor):
+                        optimizer.state[p]["step"] = step.to(device=p.device, dtype=torch.float32)
     if ckpt.payload.get("scheduler") is not None:
         scheduler.load_state_dict(ckpt.payload["scheduler"])
     state = TrainState.from_dict(ckpt.payload.get("train_state", {}), world)
@@ -499,7 +520,7 @@ def train_step(net: torch.nn.Module, batch, optimizer: torch.optim.Optimizer, pa
     losses = net(batch, generator=generator)
     optimizer.zero_grad(set_to_none=True)
     losses["loss"].backward()
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, clip, foreach=_fused_ok(params))
     skipped = not bool(torch.isfinite(grad_norm)) and skip_nonfinite
     if skipped:
         optimizer.zero_grad(set_to_none=True)
@@ -681,6 +702,31 @@ def _finish_distributed(dist_info: DistInfo) -> None:
         dist.destroy_process_group()
 
 
+# glibc mallopt(3) parameters
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory a training step frees, for the next step to reuse (process-wide).
+
+    A step allocates and frees hundreds of MB of temporaries (gathered neighbour features, kernel influences,
+    their gradients). By default glibc serves every block above its mmap threshold (at most 32 MB) with a fresh
+    mmap and unmaps it when freed, so the next step's block of the same size is zero-filled again by the kernel,
+    page by page: 35-55 thousand page faults a step of the ``small`` preset. With mmap off and a 2 GB trim
+    threshold, freed blocks stay in the heap and are reused; the process keeps its peak footprint (50 MB more at
+    this size). Returns False, changing nothing, where the C library has no ``mallopt`` (not glibc)."""
+    import ctypes
+
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
 def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
     """Run (or resume) a training run; returns a summary {step, epoch, skipped, best_score, last_val, out}.
 
@@ -694,6 +740,8 @@ def train(cfg: DiffPCRConfig, opts: TrainOptions) -> dict:
         if int(opts.threads) < 1:
             raise InputError("--threads", f"must be >= 1, got {opts.threads}")
         torch.set_num_threads(int(opts.threads))
+    if opts.keep_freed_memory:
+        keep_freed_memory()
     out = Path(opts.out)
     cfg, ckpt, init = _run_config(cfg, opts)
     eval_cfg = _eval_settings(opts, ckpt)
@@ -816,7 +864,7 @@ def _handler(args) -> int:
         epochs=args.epochs, max_steps=args.max_steps, resume=Path(args.resume) if args.resume else None,
         device=args.device or "cpu", val_steps=args.val_steps, val_limit=args.val_limit, workers=args.workers,
         save_every=args.save_every, keep_epochs=bool(args.keep_epochs), progress=not args.quiet, eval=eval_cfg,
-        threads=args.threads,
+        threads=args.threads, keep_freed_memory=bool(args.keep_freed_memory),
         init_weights=Path(args.init_weights) if args.init_weights else None,
         resume_schedule=bool(args.resume_schedule_from_provenance),
     )
@@ -853,6 +901,9 @@ def register_cli(subparsers, parents: list) -> None:
                    help="DataLoader worker processes (default 0); each uses one torch thread")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads of the training process (default: torch's; 1 is faster on a loaded machine)")
+    p.add_argument("--keep-freed-memory", action=argparse.BooleanOptionalAction, default=True,
+                   help="keep the memory a step frees for the next (glibc; default on, about 1.15x faster on this "
+                        "project's 2-core machine)")
     p.add_argument("--save-every", type=int, default=0, help="also write last.pt every N steps")
     p.add_argument("--keep-epochs", action="store_true",
                    help="also keep each finished epoch's weights as OUT/epochs/epoch_NNN.pt (about 9 MB each)")

@@ -183,3 +183,60 @@ def test_max_pool_sends_the_gradient_of_ties_to_the_first_maximal_slot():
             column = [float(padded[j, c]) for j in nbr[i].tolist()]
             twin[int(nbr[i, column.index(max(column))]), c] += float(weights[i, c])
     assert torch.allclose(x.grad, twin[:50], rtol=0, atol=1e-12)
+
+
+def test_fused_adam_takes_the_loop_adams_steps():
+    from diffpcr.config import presets
+    from diffpcr.train import build_optimizer
+
+    cfg = presets()["small"].train
+    gen = torch.Generator().manual_seed(0)
+    fused_model = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.Linear(7, 3))
+    loop_model = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.Linear(7, 3))
+    loop_model.load_state_dict(fused_model.state_dict())
+    fused = build_optimizer(fused_model, cfg)
+    loop = torch.optim.Adam(loop_model.parameters(), lr=cfg.lr, betas=tuple(cfg.adam_betas),
+                            weight_decay=cfg.weight_decay)
+    assert fused.param_groups[0]["fused"] and not loop.param_groups[0]["fused"]
+    for _ in range(5):
+        x = torch.randn(11, 5, generator=gen)
+        for model, opt in ((fused_model, fused), (loop_model, loop)):
+            opt.zero_grad()
+            model(x).square().sum().backward()
+            opt.step()
+    for a, b in zip(fused_model.parameters(), loop_model.parameters()):
+        assert (a - b).abs().max() < 1e-6
+
+
+def test_resuming_a_checkpoint_of_the_loop_adam_continues_fused():
+    from types import SimpleNamespace
+
+    from diffpcr.config import presets
+    from diffpcr.train import build_optimizer, build_scheduler, resume_training
+
+    cfg = presets()["small"].train
+    model = torch.nn.Linear(4, 2)
+    old = torch.optim.Adam(model.parameters(), lr=cfg.lr)  # as saved before the fused kernel
+    model(torch.ones(1, 4)).sum().backward()
+    old.step()
+    saved = SimpleNamespace(payload={"optimizer": old.state_dict()}, model_state=model.state_dict())
+    opt = build_optimizer(model, cfg)
+    resume_training(saved, model, opt, build_scheduler(opt, cfg), 1)
+    assert opt.param_groups[0]["fused"] and opt.param_groups[0]["lr"] == cfg.lr
+    assert float(opt.state[model.weight]["step"]) == 1.0
+    model(torch.ones(1, 4)).sum().backward()
+    opt.step()  # the fused kernel runs on the loaded state
+    assert float(opt.state[model.weight]["step"]) == 2.0
+
+
+def test_keep_freed_memory_applies_on_glibc():
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    # in a child, so that the test process keeps its allocator settings
+    code = "from diffpcr.train import keep_freed_memory; print(keep_freed_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "True"
