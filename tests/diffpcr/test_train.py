@@ -139,11 +139,15 @@ def test_paper_optimiser_and_schedule_follow_the_reference():
 # ------------------------------------------------------------------------------------------------ train command
 
 
-def test_train_command_runs_two_steps_then_resumes(tmp_path, data):
+def test_train_command_runs_two_steps_then_resumes(tmp_path, data, monkeypatch):
+    import diffpcr.train as train_module
+
+    kept = []
+    monkeypatch.setattr(train_module, "keep_freed_memory", lambda: kept.append(True) or True)
     run = tmp_path / "run"
     code = cli_main(["train", "--preset", "small", *sets(), "--data", str(data), "--max-steps", "2",
                      "--val-steps", "1", "--out", str(run), "--quiet"])
-    assert code == 0
+    assert code == 0 and kept == [True]  # the allocator setting is on by default
     assert {p.name for p in run.iterdir()} >= {"config.yaml", "train_log.jsonl", "val_log.jsonl", "last.pt", "best.pt"}
     log = rows(run / "train_log.jsonl")
     assert [r["step"] for r in log] == [1, 2]
@@ -156,8 +160,9 @@ def test_train_command_runs_two_steps_then_resumes(tmp_path, data):
     assert first.payload["optimizer"]["state"]  # Adam moments saved
     assert "neighbour_limits:" in (run / "config.yaml").read_text()
 
-    code = cli_main(["train", "--resume", str(run / "last.pt"), "--max-steps", "3", "--val-steps", "1", "--quiet"])
-    assert code == 0
+    code = cli_main(["train", "--resume", str(run / "last.pt"), "--max-steps", "3", "--val-steps", "1", "--quiet",
+                     "--no-keep-freed-memory"])
+    assert code == 0 and kept == [True]  # ... and off with the flag
     log = rows(run / "train_log.jsonl")
     assert [r["step"] for r in log] == [1, 2, 3]
     second = load_checkpoint(run / "last.pt")
