@@ -57,8 +57,9 @@ import torch
 from nonrigid.config import build_dataclass
 from nonrigid.devices import synchronize
 from nonrigid.errors import InputError
-from nonrigid.evaluation import identity_metrics_or_none, read_results
-from nonrigid.fsutil import append_jsonl, file_sha256, to_plain, write_json, write_text
+from nonrigid.evaluation import RowCache as _BaseRowCache
+from nonrigid.evaluation import defaults_digest, identity_metrics_or_none
+from nonrigid.fsutil import file_sha256, to_plain, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.pipeline import EvalConfig, correspondence_metrics
 from nonrigid.types import Correspondences
@@ -296,34 +297,11 @@ class ResultsOptions:
 
 
 # ------------------------------------------------------------------------------------------------- the row cache
-class RowCache:
-    """Finished rows in ``<folder>/rows.jsonl`` (one JSON object a line, appended and fsynced as each finishes).
+class RowCache(_BaseRowCache):
+    """:class:`nonrigid.evaluation.RowCache` whose rows are stamped with this machine's CPU and torch threads."""
 
-    ``get(key)`` returns a stored row (counted as reused), ``put(row)`` stores one with a ``"key"`` (counted as
-    computed). Rows whose status is not "ok" are never stored: a rerun retries them.
-    """
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self.path = self.folder / "rows.jsonl"
-        self.rows = {r["key"]: r for r in read_results(self.path) if "key" in r}
-        self.computed = 0
-        self.reused = 0
-
-    def get(self, key: str) -> Optional[dict]:
-        row = self.rows.get(key)
-        if row is not None:
-            self.reused += 1
-        return row
-
-    def put(self, row: dict) -> dict:
-        self.computed += 1
-        row.setdefault("measured", _stamp())
-        if row.get("status") == "ok":
-            self.rows[row["key"]] = row
-            append_jsonl(self.path, row)
-        return row
+    def stamp(self) -> dict:
+        return _stamp()
 
 
 def _stamp() -> dict:
@@ -489,17 +467,9 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
 
 
 def _defaults_digest() -> str:
-    """Changes whenever a code default that decides a pipeline row changes (the NDP config's defaults and its
-    presets, pruner settings, pipeline defaults). The NDP defaults were missing until 2026-12-23: a change of a
-    dataclass default alone (the choice's ratios) kept the cached rows of the old one."""
-    from ndp.config import PRESETS, NDPConfig
-    from nonrigid.pipeline import DEFAULT_CONFIG
-    from nonrigid.pruners import ConsistencyConfig
-
-    text = json.dumps({"presets": PRESETS, "ndp": NDPConfig().to_dict(),
-                       "pruner": dataclasses.asdict(ConsistencyConfig()),
-                       "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """:func:`nonrigid.evaluation.defaults_digest`. The NDP defaults were missing from it until 2026-12-23: a change
+    of a dataclass default alone (the choice's ratios) kept the cached rows of the old one."""
+    return defaults_digest()
 
 
 def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list[PipelineRowSpec],

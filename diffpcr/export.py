@@ -19,8 +19,9 @@ defaults of ``nonrigid eval``); a missing OUT counts as beaten. The provenance t
 ``--pipeline-pairs N`` (and ``--pipeline-extra FILE.npz``, repeatable) adds a second test: the whole default
 pipeline (``diffpcr`` + the default pruner and back-end, as ``nonrigid eval`` runs it) on N of those validation
 pairs (evenly spaced) and the extra pairs, with each file. The candidate must also reach a mean EPE no higher
-than the file at OUT. Better matches do not always make a better registration: a candidate of session 25
-validated at IR + NFMR 95.2 against 92.9 and made the cactus views of the results page worse (docs/DIFFPCR.md).
+than the file at OUT (``--pipeline-cache DIR`` keeps its rows for a rerun). Better matches do not always make a
+better registration: a candidate of session 25 validated at IR + NFMR 95.2 against 92.9 and made the cactus views
+of the results page worse (docs/DIFFPCR.md).
 """
 
 from __future__ import annotations
@@ -134,35 +135,68 @@ def pipeline_pairs(root: str | Path, count: int, extra: Optional[list] = None) -
     return chosen
 
 
-def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str = "cpu") -> dict:
-    """The default pipeline with the ``diffpcr`` matcher on ``weights``, as ``nonrigid eval`` runs each pair (its
-    per-pair seed, no mesh refinement): {"pairs": [{"pair", "EPE", "AccR", "kept_fit"}], "EPE", "AccR"} (means).
+def _pipeline_row_key(weights_id: str, pair_path: str | Path, pair_name: str, seed: int, device: str) -> str:
+    """Key of one cached pipeline row: the weights, the pair file's bytes and name (its seed derives from the name),
+    the seed and device, the code defaults that decide the fit (:func:`nonrigid.evaluation.defaults_digest`) and the
+    package and torch versions."""
+    import hashlib
+    import json
 
+    from nonrigid import __version__
+    from nonrigid.evaluation import defaults_digest
+
+    text = json.dumps({"weights": weights_id, "pair": sha256(pair_path), "name": pair_name, "seed": int(seed),
+                       "device": str(device),
+                       "defaults": defaults_digest(), "version": __version__, "torch": torch.__version__},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str = "cpu",
+                    cache: str | Path | None = None, weights_id: Optional[str] = None) -> dict:
+    """The default pipeline with the ``diffpcr`` matcher on ``weights``, as ``nonrigid eval`` runs each pair (its
+    per-pair seed, no mesh refinement): {"pairs": [{"pair", "EPE", "AccR", "kept_fit", "reused"}], "EPE", "AccR"}
+    (means).
+
+    cache: a folder of finished rows (:class:`nonrigid.evaluation.RowCache`), keyed by ``weights_id`` (default the
+    file's SHA-256), the pair file's SHA-256, the seed, the device and the code defaults: a gate run again after a
+    stop, or a second candidate gated against the same shipped file, reuses the rows already fitted.
     Raises InputError naming a pair without ground-truth flow."""
     import copy
     import warnings
 
     from ndp.backend import kept_fit
     from nonrigid.errors import InputError
+    from nonrigid.evaluation import RowCache
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
     cfg = copy.deepcopy(DEFAULT_CONFIG)
     cfg.update(seed=int(seed), device=device)
     cfg["matcher"] = {"name": "diffpcr", "weights": str(weights)}
     cfg["refine"] = {"name": "none"}
+    store = RowCache(cache) if cache is not None else None
+    ident = weights_id or sha256(weights)
     pipe = Pipeline(cfg)
     rows = []
     for path in pairs:
         pair = pipe.load(pair=path)
         if not pair.has_gt:
             raise InputError(path, "no ground-truth flow: the pipeline test needs pairs with ground truth")
+        key = _pipeline_row_key(ident, path, pair.name, seed, device) if store is not None else None
+        stored = store.get(key) if store is not None else None
+        if stored is not None:
+            rows.append({"pair": str(path), **{k: stored[k] for k in ("EPE", "AccR", "kept_fit")}, "reused": True})
+            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             result = pipe.run(pair, seed=pair_run_seed(pair.name, int(seed)))
         # no choice recorded and no fallback: the matched fit was kept without a choice (select_against_chamfer off)
         kept = kept_fit(result.diagnostics.get("backend") or {}) or "matched"
-        rows.append({"pair": str(path), "EPE": float(result.metrics["EPE"]), "AccR": float(result.metrics["AccR"]),
-                     "kept_fit": kept})
+        row = {"pair": str(path), "EPE": float(result.metrics["EPE"]), "AccR": float(result.metrics["AccR"]),
+               "kept_fit": kept}
+        if store is not None:
+            store.put({"key": key, "status": "ok", "weights": ident, **row})
+        rows.append({**row, "reused": False})
     count = max(1, len(rows))
     return {"pairs": rows, "EPE": sum(r["EPE"] for r in rows) / count, "AccR": sum(r["AccR"] for r in rows) / count}
 
@@ -205,14 +239,15 @@ def rank_checkpoints(paths: list, val_data: str | Path, overrides: Optional[list
 
 def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Path, overrides: Optional[list] = None,
                      val_steps: int = 5, val_limit: Optional[int] = None, seed: int = 0, pipeline_count: int = 0,
-                     pipeline_extra: Optional[list] = None) -> dict:
+                     pipeline_extra: Optional[list] = None, pipeline_cache: str | Path | None = None) -> dict:
     """Export ``checkpoint`` to ``out`` only when it validates better than the weights already at ``out``.
 
     Both are scored now by ``diffpcr.train.validate`` (IR + NFMR, %) on the ``val`` split of ``val_data`` (or the
     folder itself), ``val_steps`` reverse steps, ``seed``, the pipeline's default eval settings. With
     ``pipeline_count`` > 0 or ``pipeline_extra`` files, both are also run through the whole default pipeline on
     :func:`pipeline_pairs` (:func:`pipeline_scores`), and the candidate's mean EPE must not exceed the current
-    file's. Returns {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline"
+    file's; ``pipeline_cache`` keeps those rows (the candidate's keyed by the checkpoint's SHA-256 and the
+    overrides) so that a rerun or another candidate against the same file reuses them. Returns {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline"
     (None without that test), "provenance" (when written)}.
     """
     from .data import split_root
@@ -237,8 +272,9 @@ def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Pa
         with tempfile.TemporaryDirectory(prefix="diffpcr-export-") as scratch:
             shipped_as = Path(scratch) / "candidate.pt"
             export_weights(checkpoint, shipped_as, overrides)
-            pipeline = {"candidate": pipeline_scores(shipped_as, pairs, seed), "current": pipeline_scores(out, pairs,
-                                                                                                             seed)}
+            cand_id = f"checkpoint {sha256(checkpoint)} {sorted(overrides or [])}"
+            pipeline = {"candidate": pipeline_scores(shipped_as, pairs, seed, cache=pipeline_cache, weights_id=cand_id),
+                        "current": pipeline_scores(out, pairs, seed, cache=pipeline_cache)}
         pipeline["passed"] = pipeline["candidate"]["EPE"] <= pipeline["current"]["EPE"]
         better = pipeline["passed"]
     result = {"written": better, "candidate": cand, "current": current, "val_data": str(root), "pipeline": pipeline}
@@ -269,6 +305,9 @@ def main(argv: Optional[list] = None) -> int:
                              "files; the candidate's mean EPE must not be higher (default 0: off)")
     parser.add_argument("--pipeline-extra", action="append", default=[], metavar="PAIR.npz",
                         help="another validation pair (with ground truth) for that pipeline test; repeatable")
+    parser.add_argument("--pipeline-cache", default=None, metavar="DIR",
+                        help="keep the pipeline test's finished rows here and reuse them (a rerun after a stop, or "
+                             "another candidate against the same file, fits only what is missing)")
     args = parser.parse_args(argv)
     from nonrigid.errors import InputError
 
@@ -278,7 +317,7 @@ def main(argv: Optional[list] = None) -> int:
                 raise InputError("--only-if-better", "needs --val-data: both files are validated on the same pairs")
             result = export_if_better(args.checkpoint, args.out, args.val_data, args.overrides, args.val_steps,
                                       args.val_limit, pipeline_count=args.pipeline_pairs,
-                                      pipeline_extra=args.pipeline_extra)
+                                      pipeline_extra=args.pipeline_extra, pipeline_cache=args.pipeline_cache)
             cur = result["current"]
             line = (f"candidate IR + NFMR {result['candidate']['score']:.1f} vs "
                     + ("no file" if cur is None else f"{cur['score']:.1f} of {args.out}")

@@ -37,7 +37,7 @@ from .fsutil import LOCK_NAME, append_jsonl, folder_lock, write_json, write_text
 from .metrics import mean_over_pairs
 from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
-__all__ = ["read_results", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
+__all__ = ["read_results", "RowCache", "defaults_digest", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
            "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
@@ -62,6 +62,57 @@ def read_results(path: Path) -> list[dict]:
         with open(path, "r+b") as fh:
             fh.truncate(good_bytes)
     return rows
+
+
+class RowCache:
+    """Finished rows in ``<folder>/rows.jsonl`` (one JSON object a line, appended and fsynced as each finishes).
+
+    ``get(key)`` returns a stored row (counted as reused), ``put(row)`` stores one with a ``"key"`` (counted as
+    computed) and a ``"measured"`` stamp (:meth:`stamp`: when; a subclass may add where). Rows whose status is not
+    "ok" are never stored: a rerun retries them. A torn last line (a kill mid-write) is dropped on reading.
+    """
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.path = self.folder / "rows.jsonl"
+        self.rows = {r["key"]: r for r in read_results(self.path) if "key" in r}
+        self.computed = 0
+        self.reused = 0
+
+    def stamp(self) -> dict:
+        return {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+    def get(self, key: str) -> Optional[dict]:
+        row = self.rows.get(key)
+        if row is not None:
+            self.reused += 1
+        return row
+
+    def put(self, row: dict) -> dict:
+        self.computed += 1
+        row.setdefault("measured", self.stamp())
+        if row.get("status") == "ok":
+            self.rows[row["key"]] = row
+            append_jsonl(self.path, row)
+        return row
+
+
+def defaults_digest() -> str:
+    """Changes whenever a code default that decides a pipeline result changes (the NDP config's defaults and its
+    presets, the pruner's settings, the pipeline's defaults): part of every cached row's key."""
+    import dataclasses
+    import hashlib
+
+    from ndp.config import PRESETS, NDPConfig
+
+    from .pipeline import DEFAULT_CONFIG
+    from .pruners import ConsistencyConfig
+
+    text = json.dumps({"presets": PRESETS, "ndp": NDPConfig().to_dict(),
+                       "pruner": dataclasses.asdict(ConsistencyConfig()),
+                       "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 HEADLINE_RULE = ("mean over pairs; a failed pair counts as the identity deformation (zero flow); pairs without "

@@ -6,7 +6,7 @@
 #   CAND=/work/runs/small_cpu/best.pt STAGE=/work/runs/check_e30 scripts/check_candidate.sh
 #
 # Stages, in order, each skipped when STAGE/<stage>.done exists (so a rerun after a stop goes on where it was; the
-# results page also reuses its finished rows from STAGE/results_cache):
+# gate's pipeline test and the results page also reuse their finished rows from PIPELINE_CACHE and RESULTS_CACHE):
 #   gate      python -m diffpcr.export --only-if-better: the candidate (with the inference settings it would ship with,
 #             sampler.init=$INIT) against a copy of the shipped file on the same validation pairs, IR + NFMR, then the
 #             default pipeline on PIPELINE_PAIRS validation pairs and the four validation cactus views (mean EPE).
@@ -15,7 +15,7 @@
 #             a failed check ends the run ("vetoed: variants ...").
 #   tables    python -m benchmarks.validation_tables matcher --weights: the start and threshold rows of the model card
 #             (validation pairs only), to choose the start again before shipping.
-#   results   nonrigid bench --results --weights: the whole results page into STAGE/docs.
+#   results   nonrigid bench --results --weights: the whole results page into STAGE/docs (its rows in RESULTS_CACHE).
 #   large     nonrigid bench --only large --weights: the 1.35 M-vertex case.
 #   rotation  python -m benchmarks.rotation --weights: IR against the rotation between the views.
 # At the end STAGE/diffpcr_small.pt is the file to ship and STAGE/verdict says "passed"; copying it and the pages
@@ -32,9 +32,13 @@
 #   SHIPPED   the file the candidate must beat (default diffpcr/weights/diffpcr_small.pt)
 #   INIT      the reverse process's start stored with the candidate (default backbone, the shipped setting)
 #   PIPELINE_PAIRS  the gate's pipeline test pairs (default 12; 0: IR + NFMR alone decide)
+#   PIPELINE_CACHE  the finished rows of that test (default STAGE/pipeline_cache); point several checks against
+#             the same shipped file at one folder and the shipped file's rows are fitted once
 #   VAL_LIMIT optional: the gate validates on at most this many pairs (a toy run)
 #   STAGES    the stages to run (default "gate variants tables results large rotation")
 #   REPEATS   seeds of variants and large (default 3); PAIRS, CACTUS_PAIRS: the results page (default 12 and 6)
+#   RESULTS_CACHE  the results page's finished rows (default STAGE/results_cache); shared by several checks, the
+#             rows that do not depend on the weights (chamfer-only, CPD, Lepard's file) are fitted once
 set -euo pipefail
 
 REPO=$(cd "$(dirname "$0")/.." && pwd)
@@ -58,6 +62,8 @@ stage_abs=$(outside_repo STAGE "$STAGE" "$REPO") || exit 2
 [ -f "$CAND" ] || { echo "error: $CAND: candidate checkpoint not found" >&2; exit 2; }
 mkdir -p "$stage_abs"
 STAGE=$stage_abs
+PIPELINE_CACHE=$(outside_repo PIPELINE_CACHE "${PIPELINE_CACHE:-$STAGE/pipeline_cache}" "$REPO") || exit 2
+RESULTS_CACHE=$(outside_repo RESULTS_CACHE "${RESULTS_CACHE:-$STAGE/results_cache}" "$REPO") || exit 2
 WEIGHTS=$STAGE/diffpcr_small.pt
 [ -f "$SHIPPED" ] || { echo "error: $SHIPPED: shipped weights not found" >&2; exit 2; }
 shipped_sha=$(sha256sum "$SHIPPED" | cut -d' ' -f1)
@@ -96,7 +102,7 @@ if wanted gate && done_or_run gate; then
   fi
   python -m diffpcr.export "$STAGE/candidate.pt" "$WEIGHTS" --set sampler.init="$INIT" --only-if-better \
     --val-data "$VAL_DATA" ${VAL_LIMIT:+--val-limit "$VAL_LIMIT"} --pipeline-pairs "$PIPELINE_PAIRS" \
-    "${extra[@]}" | tee "$STAGE/gate.log"
+    --pipeline-cache "$PIPELINE_CACHE" "${extra[@]}" | tee "$STAGE/gate.log"
   mark gate
 fi
 [ -f "$STAGE/gate.done" ] || { echo "error: the gate has not run in $STAGE (add gate to STAGES)" >&2; exit 2; }
@@ -129,7 +135,7 @@ if wanted tables && done_or_run tables; then
 fi
 if wanted results && done_or_run results; then
   nonrigid bench --results --testdata "$TESTDATA" --weights "$WEIGHTS" --data-4dmatch "$DATA/s4dm" \
-    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20,50 --cactus-pairs "$CACTUS_PAIRS" --out "$STAGE/docs" --cache "$STAGE/results_cache"
+    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20,50 --cactus-pairs "$CACTUS_PAIRS" --out "$STAGE/docs" --cache "$RESULTS_CACHE"
   mark results
 fi
 if wanted large && done_or_run large; then

@@ -73,4 +73,6 @@ def test_check_candidate_gates_then_stops_at_the_first_stage_it_cannot_pass(tmp_
     assert proc.returncode == 2 and "candidate checkpoint not found" in proc.stderr
     proc = _run({**env, "CAND": str(worse), "STAGE": str(REPO / "inside")})
     assert proc.returncode == 2 and "inside the repository" in proc.stderr and not (REPO / "inside").exists()
+    proc = _run({**env, "CAND": str(worse), "STAGE": str(tmp_path / "s4"), "PIPELINE_CACHE": str(REPO / "inside")})
+    assert proc.returncode == 2 and "PIPELINE_CACHE=" in proc.stderr and not (REPO / "inside").exists()
     assert _digests() == before  # the shipped weights, card and curve are untouched

@@ -163,7 +163,7 @@ def test_export_pipeline_test_can_veto_a_better_validating_candidate(data, first
     monkeypatch.setattr(train_module, "validate", lambda *a, **k: {"IR": next(scores), "NFMR": 0.0, "pairs": 1})
     epe = {}
 
-    def fake_scores(weights, pairs, seed=0, device="cpu"):
+    def fake_scores(weights, pairs, seed=0, device="cpu", **cache):
         value = epe["current"] if Path(weights) == out else epe["candidate"]
         return {"pairs": [{"pair": str(p), "EPE": value, "AccR": 0.0, "kept_fit": "matched"} for p in pairs],
                 "EPE": value, "AccR": 0.0}
@@ -197,6 +197,29 @@ def test_pipeline_scores_run_the_default_pipeline_like_eval(data, first_run):
     want = pipe.run(pair, seed=pair_run_seed(pair.name, 0)).metrics["EPE"]
     assert math.isfinite(got["EPE"]) and got["EPE"] == pytest.approx(want, rel=1e-6)
     assert got["pairs"][0]["kept_fit"] in ("matched", "chamfer", "fallback", "refit")
+
+
+def test_pipeline_scores_reuse_cached_rows_of_the_same_weights_and_pair(data, first_run, tmp_path, monkeypatch):
+    """With a cache folder the rows of a finished (weights, pair, seed) are stored; a second call fits nothing and
+    gives the same figures, while other weights (another weights_id) or another seed are fitted again."""
+    from diffpcr.export import pipeline_pairs, pipeline_scores
+    from nonrigid.pipeline import Pipeline
+
+    pairs = pipeline_pairs(data / "val", 1)
+    cache = tmp_path / "cache"
+    first = pipeline_scores(first_run / "weights.pt", pairs, cache=cache)
+    assert [r["reused"] for r in first["pairs"]] == [False]
+    fits = []
+    real_run = Pipeline.run
+    monkeypatch.setattr(Pipeline, "run", lambda self, *a, **k: fits.append(1) or real_run(self, *a, **k))
+    again = pipeline_scores(first_run / "weights.pt", pairs, cache=cache)
+    assert fits == [] and [r["reused"] for r in again["pairs"]] == [True]
+    assert again["EPE"] == first["EPE"] and again["pairs"][0]["kept_fit"] == first["pairs"][0]["kept_fit"]
+    other = pipeline_scores(first_run / "weights.pt", pairs, cache=cache, weights_id="another candidate")
+    assert fits == [1] and [r["reused"] for r in other["pairs"]] == [False]
+    pipeline_scores(first_run / "weights.pt", pairs, seed=1, cache=cache)
+    assert fits == [1, 1]
+    assert len((cache / "rows.jsonl").read_text().splitlines()) == 3
 
 
 def test_rank_scores_as_the_export_does_best_first(data, first_run, tmp_path, capsys):

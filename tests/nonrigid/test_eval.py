@@ -305,3 +305,22 @@ def test_eval_thresholds_come_from_the_config_and_default_to_the_papers(tmp_path
     (row,) = read_results(tmp_path / "eval" / "results.jsonl")
     for key in ("AccS", "AccR", "Outlier"):
         assert row[key] == pytest.approx(custom_metrics[key], abs=1e-9), key
+
+
+def test_row_cache_keeps_ok_rows_across_instances_and_drops_a_torn_line(tmp_path):
+    """RowCache: an "ok" row put is found by a new instance on the same folder (stamped, counted); a row of another
+    status is not stored; a torn last line (a kill mid-write) is dropped and the next append starts clean."""
+    from nonrigid.evaluation import RowCache
+
+    cache = RowCache(tmp_path / "c")
+    cache.put({"key": "a", "status": "ok", "EPE": 0.5})
+    cache.put({"key": "b", "status": "error", "error": "boom"})
+    assert cache.computed == 2 and cache.get("b") is None
+    with open(tmp_path / "c" / "rows.jsonl", "a") as fh:
+        fh.write('{"key": "torn", "sta')
+    again = RowCache(tmp_path / "c")
+    row = again.get("a")
+    assert row["EPE"] == 0.5 and "date" in row["measured"] and again.reused == 1
+    assert again.get("torn") is None
+    again.put({"key": "c", "status": "ok"})
+    assert sorted(RowCache(tmp_path / "c").rows) == ["a", "c"]
