@@ -22,6 +22,7 @@ process writes (timings apart), plus ``<out>/merge.json``.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import re
@@ -43,23 +44,37 @@ __all__ = ["read_results", "RowCache", "defaults_digest", "summarize", "identity
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
 
 
+def _good_rows(fh) -> tuple[list[dict], int]:
+    rows, good_bytes = [], 0
+    fh.seek(0)
+    for raw in fh:
+        try:
+            row = json.loads(raw)
+        except json.JSONDecodeError:
+            break
+        if not raw.endswith(b"\n"):
+            break
+        rows.append(row)
+        good_bytes += len(raw)
+    return rows, good_bytes
+
+
 def read_results(path: Path) -> list[dict]:
-    """Rows of a results.jsonl; a torn last line (the process was killed mid-write) is dropped."""
+    """Rows of a results.jsonl; a torn last line (the process was killed mid-write) is dropped and cut off.
+
+    Read under a shared ``flock`` and cut under an exclusive one, the lock ``nonrigid.fsutil.append_jsonl`` holds
+    while it writes: a line another process is writing is never taken for a torn one."""
+    path = Path(path)
     if not path.exists():
         return []
-    rows, good_bytes = [], 0
     with open(path, "rb") as fh:
-        for raw in fh:
-            try:
-                row = json.loads(raw)
-            except json.JSONDecodeError:
-                break
-            if not raw.endswith(b"\n"):
-                break
-            rows.append(row)
-            good_bytes += len(raw)
-    if good_bytes != path.stat().st_size:  # cut the torn tail so the next append starts clean
+        fcntl.flock(fh.fileno(), fcntl.LOCK_SH)
+        rows, good_bytes = _good_rows(fh)
+        torn = good_bytes != os.fstat(fh.fileno()).st_size
+    if torn:  # cut the torn tail so the next append starts clean (read again under the writers' lock)
         with open(path, "r+b") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            rows, good_bytes = _good_rows(fh)
             fh.truncate(good_bytes)
     return rows
 

@@ -66,11 +66,15 @@ def write_json(path: str | os.PathLike, data: Any) -> None:
 def append_jsonl(path: str | os.PathLike, row: dict) -> None:
     """Append ``row`` to ``path`` as one JSON line (the file is created when missing), flushed and fsynced before
     returning, so a row once written survives a kill or a power cut. The line is encoded before the file is
-    opened: a row that cannot be encoded leaves the file untouched."""
-    line = json.dumps(row) + "\n"
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(line)
-        fh.flush()
+    opened: a row that cannot be encoded leaves the file untouched. The write holds an exclusive ``flock`` on the
+    file, so processes appending to one file (two lanes sharing a row cache) never interleave their lines, and a
+    reader that takes the lock (``nonrigid.evaluation.read_results``) never sees a line half written."""
+    data = (json.dumps(row) + "\n").encode("utf-8")
+    with open(path, "ab") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fh.fileno(), view):]
         os.fsync(fh.fileno())
 
 

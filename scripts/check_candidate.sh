@@ -37,6 +37,9 @@
 #   VAL_LIMIT optional: the gate validates on at most this many pairs (a toy run)
 #   STAGES    the stages to run (default "gate variants tables results large rotation")
 #   REPEATS   seeds of variants and large (default 3); PAIRS, CACTUS_PAIRS: the results page (default 12 and 6)
+#   JOBS      2: after the gate, two lanes at once (variants, the 4dlomatch rows of the results page, large | tables,
+#             the other sections' rows, rotation), then the page rendered from the cache; for two cores, with
+#             OMP_NUM_THREADS=1 (default 1: one stage after another)
 #   RESULTS_CACHE  the results page's finished rows (default STAGE/results_cache); shared by several checks, the
 #             rows that do not depend on the weights (chamfer-only, CPD, Lepard's file) are fitted once
 set -euo pipefail
@@ -55,6 +58,7 @@ STAGES=${STAGES:-gate variants tables results large rotation}
 REPEATS=${REPEATS:-3}
 PAIRS=${PAIRS:-12}
 CACTUS_PAIRS=${CACTUS_PAIRS:-6}
+JOBS=${JOBS:-1}
 cd "$REPO"
 
 . "$REPO/scripts/common.sh"
@@ -111,11 +115,68 @@ if ! weights_are_candidate; then
   exit 0
 fi
 
-if wanted variants && done_or_run variants; then
-  nonrigid bench --only variants --repeats "$REPEATS" --weights "$WEIGHTS" --out "$STAGE/variants" \
-    --cache "$STAGE/variants_cache" --testdata "$TESTDATA" --quiet > /dev/null
-  mark variants
+# each stage function marks its stage done only when its command succeeds (set -e does not act inside the lanes'
+# && lists, so the test is explicit) and returns the command's status
+run_variants() {
+  if wanted variants && done_or_run variants; then
+    nonrigid bench --only variants --repeats "$REPEATS" --weights "$WEIGHTS" --out "$STAGE/variants" \
+      --cache "$STAGE/variants_cache" --testdata "$TESTDATA" --quiet > /dev/null && mark variants
+  fi
+}
+run_tables() {
+  if wanted tables && done_or_run tables; then
+    python -m benchmarks.validation_tables matcher --data "$DATA/s4dm" --data "$DATA/s4dlo" --weights "$WEIGHTS" \
+      --out "$STAGE/validation.json" && mark tables
+  fi
+}
+results_page() {  # $1: the page's folder; further arguments go to bench (--sections for a lane's share)
+  local out=$1
+  shift
+  nonrigid bench --results --testdata "$TESTDATA" --weights "$WEIGHTS" --data-4dmatch "$DATA/s4dm" \
+    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20,50 --cactus-pairs "$CACTUS_PAIRS" --out "$out" \
+    --cache "$RESULTS_CACHE" "$@"
+}
+run_results() {
+  if wanted results && done_or_run results; then
+    results_page "$STAGE/docs" && mark results
+  fi
+}
+results_rows() {  # a lane's share of the results page: its sections' rows into RESULTS_CACHE (the page is a scratch)
+  if wanted results && [ ! -f "$STAGE/results.done" ]; then
+    results_page "$STAGE/results_parts/$1" --sections "$1"
+  fi
+}
+run_large() {
+  if wanted large && done_or_run large; then
+    nonrigid bench --only large --repeats "$REPEATS" --weights "$WEIGHTS" --out "$STAGE/large" --testdata "$TESTDATA" \
+      --quiet > /dev/null && mark large
+  fi
+}
+run_rotation() {
+  if wanted rotation && done_or_run rotation; then
+    python -m benchmarks.rotation --data "$DATA/s4dm" --pairs 6 --axes 2 --weights "$WEIGHTS" \
+      --out "$STAGE/rotation_ir.json" --png "$STAGE/rotation_ir.png" && mark rotation
+  fi
+}
+
+if [ "$JOBS" -gt 1 ]; then
+  # two lanes of about equal length; the results page's rows split by section (they share RESULTS_CACHE, whose
+  # appends are locked), then the sequence below finds every stage done but the page, which it renders from the cache
+  echo "check_candidate: two lanes (STAGE/lane_a.log, STAGE/lane_b.log)"
+  ( run_variants && results_rows 4dlomatch && run_large ) > "$STAGE/lane_a.log" 2>&1 &
+  lane_a=$!
+  ( run_tables && results_rows 4dmatch,cactus,moose && run_rotation ) > "$STAGE/lane_b.log" 2>&1 &
+  lane_b=$!
+  failed_lanes=""
+  wait "$lane_a" || failed_lanes="$failed_lanes lane_a"
+  wait "$lane_b" || failed_lanes="$failed_lanes lane_b"
+  if [ -n "$failed_lanes" ]; then
+    echo "error: a lane failed:$failed_lanes (see $STAGE/<lane>.log); a rerun goes on from the finished stages" >&2
+    exit 1
+  fi
 fi
+
+run_variants
 if [ -f "$STAGE/variants.done" ]; then
   failed=$(python -c "import json,sys; v=json.load(open(sys.argv[1]))['variants']
 print('SKIPPED' if 'skipped' in v else ','.join(x.replace(' ', '_') for x in v['failed']))" "$STAGE/variants/bench.json")
@@ -127,27 +188,10 @@ print('SKIPPED' if 'skipped' in v else ','.join(x.replace(' ', '_') for x in v['
     exit 0
   fi
 fi
-
-if wanted tables && done_or_run tables; then
-  python -m benchmarks.validation_tables matcher --data "$DATA/s4dm" --data "$DATA/s4dlo" --weights "$WEIGHTS" \
-    --out "$STAGE/validation.json"
-  mark tables
-fi
-if wanted results && done_or_run results; then
-  nonrigid bench --results --testdata "$TESTDATA" --weights "$WEIGHTS" --data-4dmatch "$DATA/s4dm" \
-    --data-4dlomatch "$DATA/s4dlo" --pairs "$PAIRS" --steps-list 20,50 --cactus-pairs "$CACTUS_PAIRS" --out "$STAGE/docs" --cache "$RESULTS_CACHE"
-  mark results
-fi
-if wanted large && done_or_run large; then
-  nonrigid bench --only large --repeats "$REPEATS" --weights "$WEIGHTS" --out "$STAGE/large" --testdata "$TESTDATA" \
-    --quiet > /dev/null
-  mark large
-fi
-if wanted rotation && done_or_run rotation; then
-  python -m benchmarks.rotation --data "$DATA/s4dm" --pairs 6 --axes 2 --weights "$WEIGHTS" \
-    --out "$STAGE/rotation_ir.json" --png "$STAGE/rotation_ir.png"
-  mark rotation
-fi
+run_tables
+run_results
+run_large
+run_rotation
 for s in $STAGES; do
   [ -f "$STAGE/$s.done" ] || { verdict "incomplete: stage $s has not finished"; exit 1; }
 done

@@ -56,17 +56,24 @@ def test_check_candidate_gates_then_stops_at_the_first_stage_it_cannot_pass(tmp_
     assert _sha(kept / "diffpcr_small.pt") == _sha(WEIGHTS / "diffpcr_small.pt")
     assert not (kept / "variants").exists()
 
-    # 2. the real weights against the scrambled ones: the gate writes the candidate, variants run and are skipped
-    #    (no cactus meshes), which is not a pass
+    # 2. the real weights against the scrambled ones: the gate writes the candidate, variants run (in the first of
+    #    two lanes) and are skipped (no cactus meshes), which is not a pass
     stage = tmp_path / "stage"
-    proc = _run({**env, "CAND": str(WEIGHTS / "diffpcr_small.pt"), "SHIPPED": str(worse), "STAGE": str(stage)})
+    proc = _run({**env, "CAND": str(WEIGHTS / "diffpcr_small.pt"), "SHIPPED": str(worse), "STAGE": str(stage),
+                 "JOBS": "2"})
     assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "two lanes" in proc.stdout and (stage / "lane_a.log").is_file() and (stage / "variants.done").is_file()
     assert "better: candidate IR + NFMR" in (stage / "gate.log").read_text()
     assert _sha(stage / "diffpcr_small.pt") != _sha(worse) and (stage / "gate.done").is_file()
     assert (stage / "verdict").read_text().startswith("incomplete: variants were skipped")
     # resumed: the finished gate is not run again
     proc = _run({**env, "CAND": str(WEIGHTS / "diffpcr_small.pt"), "SHIPPED": str(worse), "STAGE": str(stage)})
     assert "gate already done" in proc.stdout and proc.returncode == 1
+    # a stage that fails in a lane is not marked done, and the check stops with the lane named
+    proc = _run({**env, "CAND": str(WEIGHTS / "diffpcr_small.pt"), "SHIPPED": str(worse), "STAGE": str(stage),
+                 "JOBS": "2", "STAGES": "gate variants tables", "DATA": str(tmp_path / "no_data")})
+    assert proc.returncode == 1 and "a lane failed: lane_b" in proc.stderr, proc.stderr[-3000:]
+    assert not (stage / "tables.done").exists()
 
     # bad input: one line, exit 2
     proc = _run({**env, "CAND": str(tmp_path / "missing.pt"), "STAGE": str(tmp_path / "s3")})

@@ -109,3 +109,32 @@ def test_synchronize_accepts_devices_and_names():
     synchronize(torch.device("cpu"))
     if torch.cuda.is_available():
         synchronize("cuda")
+
+
+def _append_rows(path: str, tag: int, count: int) -> None:
+    from nonrigid.fsutil import append_jsonl
+
+    for i in range(count):
+        append_jsonl(path, {"tag": tag, "i": i, "pad": "x" * 70000})  # far above any write buffer
+
+
+def test_append_jsonl_from_two_processes_never_interleaves_lines(tmp_path):
+    """Two processes appending long rows to one file (two lanes sharing a row cache): every line is whole, and
+    read_results, which takes the same lock, reads them all."""
+    import multiprocessing
+
+    from nonrigid.evaluation import read_results
+
+    path = tmp_path / "rows.jsonl"
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_append_rows, args=(str(path), tag, 40)) for tag in (0, 1)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    lines = path.read_bytes().split(b"\n")
+    assert lines[-1] == b"" and len(lines) == 81
+    rows = [json.loads(line) for line in lines[:-1]]
+    assert sorted((r["tag"], r["i"]) for r in rows) == [(t, i) for t in (0, 1) for i in range(40)]
+    assert len(read_results(path)) == 80
