@@ -247,8 +247,9 @@ def export_if_better(checkpoint: str | Path, out: str | Path, val_data: str | Pa
     ``pipeline_count`` > 0 or ``pipeline_extra`` files, both are also run through the whole default pipeline on
     :func:`pipeline_pairs` (:func:`pipeline_scores`), and the candidate's mean EPE must not exceed the current
     file's; ``pipeline_cache`` keeps those rows (the candidate's keyed by the checkpoint's SHA-256 and the
-    overrides) so that a rerun or another candidate against the same file reuses them. Returns {"written", "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline"
-    (None without that test), "provenance" (when written)}.
+    overrides) so that a rerun or another candidate against the same file reuses them. Returns {"written",
+    "candidate", "current" (None when ``out`` did not exist), "val_data", "pipeline" (None without that test),
+    "provenance" (when written)}.
     """
     from .data import split_root
 
