@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import json
 import math
 import platform
 import shlex
@@ -38,6 +37,7 @@ import numpy as np
 import torch
 
 from nonrigid.errors import InputError
+from nonrigid.evaluation import row_key
 from nonrigid.fsutil import write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
@@ -149,10 +149,6 @@ def _pipelines(config: dict) -> dict:
     return out
 
 
-def _row_key(**parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
-
-
 def _measure(pipeline, pair, corr, seed: int) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -174,7 +170,7 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
     rows = []
 
     def cached(method: str, kind: str, fraction: float, fn) -> dict:
-        key = _row_key(pair=name, digest=digest, method=method, kind=kind, fraction=fraction, seed=seed,
+        key = row_key(pair=name, digest=digest, method=method, kind=kind, fraction=fraction, seed=seed,
                        settings=settings_hash)
         row = cache.get(key)
         if row is None:
@@ -204,9 +200,9 @@ def _run_pair(pipelines: dict, name: str, path: Path, config: dict, cache, setti
 def _settings_hash() -> str:
     """Changes whenever a default that decides the rows changes (the results page's digest of the NDP presets,
     the pruner settings and the pipeline defaults) or this benchmark's own settings do."""
-    from .results import _defaults_digest
+    from nonrigid.evaluation import defaults_digest
 
-    return _row_key(defaults=_defaults_digest(), num=NUM_MATCHES, shift=SHIFT, methods=METHODS)
+    return row_key(defaults=defaults_digest(), num=NUM_MATCHES, shift=SHIFT, methods=METHODS)
 
 
 # ------------------------------------------------------------------------------------------------- summary

@@ -59,6 +59,7 @@ from nonrigid.devices import synchronize
 from nonrigid.errors import InputError
 from nonrigid.evaluation import RowCache as _BaseRowCache
 from nonrigid.evaluation import defaults_digest, identity_metrics_or_none
+from nonrigid.evaluation import row_key as _key
 from nonrigid.fsutil import file_sha256, to_plain, write_json, write_text
 from nonrigid.io import load_4dmatch_npz, pair_seed
 from nonrigid.pipeline import EvalConfig, correspondence_metrics
@@ -319,11 +320,6 @@ def _measured(rows: list[dict], device: torch.device) -> dict:
             "devices": sorted({r.get("device", str(device)) for r in rows if r.get("status") == "ok"})}
 
 
-def _key(**parts) -> str:
-    text = json.dumps(parts, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:24]
-
-
 @dataclass(frozen=True)
 class PairSource:
     """A pair file of a section: name (drives the pair's seed), path, sha256 prefix of the file."""
@@ -460,16 +456,10 @@ def _pipeline_key(run: _Run, dataset: str, src: PairSource, spec: PipelineRowSpe
     if "path" in matcher:
         matcher["path"] = file_sha256(Path(matcher["path"]))[:16]
     return _key(kind="pipeline", dataset=dataset, pair=src.name, pair_sha=src.digest, matcher=matcher,
-                defaults=_defaults_digest(),
+                defaults=defaults_digest(),
                 backend=spec.backend, pruner=run.opts.config["pruner"], seed=run.seed, device=str(run.device),
                 io=run.opts.config["io"],
                 eval=run.opts.config["eval"], version=run.version, **extra)
-
-
-def _defaults_digest() -> str:
-    """:func:`nonrigid.evaluation.defaults_digest`. The NDP defaults were missing from it until 2026-12-23: a change
-    of a dataclass default alone (the choice's ratios) kept the cached rows of the old one."""
-    return defaults_digest()
 
 
 def pipeline_table(run: _Run, dataset: str, pairs: list[PairSource], specs: list[PipelineRowSpec],

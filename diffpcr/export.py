@@ -135,23 +135,6 @@ def pipeline_pairs(root: str | Path, count: int, extra: Optional[list] = None) -
     return chosen
 
 
-def _pipeline_row_key(weights_id: str, pair_path: str | Path, pair_name: str, seed: int, device: str) -> str:
-    """Key of one cached pipeline row: the weights, the pair file's bytes and name (its seed derives from the name),
-    the seed and device, the code defaults that decide the fit (:func:`nonrigid.evaluation.defaults_digest`) and the
-    package and torch versions."""
-    import hashlib
-    import json
-
-    from nonrigid import __version__
-    from nonrigid.evaluation import defaults_digest
-
-    text = json.dumps({"weights": weights_id, "pair": sha256(pair_path), "name": pair_name, "seed": int(seed),
-                       "device": str(device),
-                       "defaults": defaults_digest(), "version": __version__, "torch": torch.__version__},
-                      sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:24]
-
-
 def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str = "cpu",
                     cache: str | Path | None = None, weights_id: Optional[str] = None) -> dict:
     """The default pipeline with the ``diffpcr`` matcher on ``weights``, as ``nonrigid eval`` runs each pair (its
@@ -167,7 +150,8 @@ def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str
 
     from ndp.backend import kept_fit
     from nonrigid.errors import InputError
-    from nonrigid.evaluation import RowCache
+    from nonrigid import __version__
+    from nonrigid.evaluation import RowCache, defaults_digest, row_key
     from nonrigid.pipeline import DEFAULT_CONFIG, Pipeline, pair_run_seed
 
     cfg = copy.deepcopy(DEFAULT_CONFIG)
@@ -176,13 +160,17 @@ def pipeline_scores(weights: str | Path, pairs: list, seed: int = 0, device: str
     cfg["refine"] = {"name": "none"}
     store = RowCache(cache) if cache is not None else None
     ident = weights_id or sha256(weights)
+    # a row's key: the weights, the seed and device, the code defaults that decide the fit and the versions (the same
+    # for every pair), then the pair file's bytes and its name (the pair's seed derives from the name)
+    common = {"weights": ident, "seed": int(seed), "device": str(device), "defaults": defaults_digest(),
+              "version": __version__, "torch": torch.__version__} if store is not None else None
     pipe = Pipeline(cfg)
     rows = []
     for path in pairs:
         pair = pipe.load(pair=path)
         if not pair.has_gt:
             raise InputError(path, "no ground-truth flow: the pipeline test needs pairs with ground truth")
-        key = _pipeline_row_key(ident, path, pair.name, seed, device) if store is not None else None
+        key = row_key(**common, pair=sha256(path), name=pair.name) if store is not None else None
         stored = store.get(key) if store is not None else None
         if stored is not None:
             rows.append({"pair": str(path), **{k: stored[k] for k in ("EPE", "AccR", "kept_fit")}, "reused": True})

@@ -38,7 +38,7 @@ from .fsutil import LOCK_NAME, append_jsonl, folder_lock, write_json, write_text
 from .metrics import mean_over_pairs
 from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
-__all__ = ["read_results", "RowCache", "defaults_digest", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
+__all__ = ["read_results", "RowCache", "row_key", "defaults_digest", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
            "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
@@ -113,9 +113,18 @@ class RowCache:
         return row
 
 
+def row_key(**parts) -> str:
+    """The key of a cached row: the SHA-256 (24 hex digits) of ``parts`` as sorted JSON (``str`` for other types)."""
+    import hashlib
+
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+
 def defaults_digest() -> str:
     """Changes whenever a code default that decides a pipeline result changes (the NDP config's defaults and its
-    presets, the pruner's settings, the pipeline's defaults): part of every cached row's key."""
+    presets, the pruner's settings, the pipeline's defaults): part of every cached row's key. The NDP defaults were
+    missing from it until 2026-12-23: a change of a dataclass default alone (the choice's ratios) kept the cached
+    rows of the old one."""
     import dataclasses
     import hashlib
 

@@ -472,7 +472,7 @@ def test_defaults_digest_follows_the_ndp_config_defaults(monkeypatch):
     """A cached results-page or contamination row is keyed by this digest: a changed NDPConfig default (not only a
     preset) must re-key it."""
     import ndp.config
-    from benchmarks.results import _defaults_digest
+    from nonrigid.evaluation import defaults_digest as _defaults_digest
 
     before = _defaults_digest()
     assert _defaults_digest() == before
