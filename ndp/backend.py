@@ -7,6 +7,7 @@ Registered in ``pyproject.toml`` as ``[project.entry-points."nonrigid.backends"]
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from typing import Optional
@@ -15,11 +16,10 @@ import torch
 
 from nonrigid.devices import synchronize
 from nonrigid.errors import NumericalError
-from nonrigid.types import Correspondences, PointCloudPair
+from nonrigid.types import Correspondences, Deformation, PointCloudPair
 
 from .config import NDPConfig
 from .optimizer import NDPOptimizer
-from .pyramid import NeuralDeformationPyramid
 
 __all__ = ["NDPBackend", "kept_fit"]
 
@@ -55,7 +55,7 @@ def kept_fit(diagnostics: dict) -> Optional[str]:
 
 
 class NDPBackend:
-    """Back-end ``ndp``: ``fit(pair, correspondences | None) -> NeuralDeformationPyramid``.
+    """Back-end ``ndp``: ``fit(pair, correspondences | None) -> Deformation`` (a fitted pyramid).
 
     Options are :class:`NDPConfig` fields plus an optional ``"preset"``. Without a preset the
     back-end picks ``reference_consecutive`` (chamfer NDP with the stall counter reset after
@@ -67,7 +67,8 @@ class NDPBackend:
     ``chamfer_landmarks`` (the chamfer fit plus an l2 landmark term) when those are only the user's landmarks
     (``run --landmarks`` with ``--matcher none``; the pipeline marks them in ``meta["landmarks"]``).
     With fewer than ``min_trusted_landmarks`` usable matches, or fewer that agree with the robust fit, it
-    returns the chamfer-only fit of ``reference_consecutive`` with a warning and records why. ``loss: auto`` resolves to
+    returns the chamfer-only fit of ``reference_consecutive`` with a warning and records why; with ``rigid_rescue``
+    (the ``robust`` preset) it first fits again from the matches' rigid motion where enough of them share one. ``loss: auto`` resolves to
     chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
     ``seed`` is used unless the options set ``seed``.
     """
@@ -255,8 +256,79 @@ class NDPBackend:
                           f"{held['refit']:.3g} against {held['chamfer']:.3g} m)")
         return refit, info
 
-    def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> NeuralDeformationPyramid:
-        """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds."""
+    def _rigid_rescue(self, src: torch.Tensor, tgt: torch.Tensor, src_l: torch.Tensor, tgt_l: torch.Tensor,
+                      weights: torch.Tensor, cfg: NDPConfig, rejected: dict):
+        """The fit again from the correspondences' rigid motion (``rigid_rescue``), where the robust fit trusted too
+        few of them (its diagnostics ``rejected``). Returns (None, diagnostics) when no rigid motion is shared by
+        enough of the used correspondences; otherwise ((rot, trans, moved target, moved target landmarks, optimiser
+        result or None), diagnostics), with ``tgt ≈ rot · src + trans`` and the target moved into the source's frame
+        by the inverse motion, so that a fit there is followed by the motion. The result is None (diagnostics
+        ``kept`` False, ``motion`` True) when the fit from the motion trusts too few landmarks too.
+        """
+        from nonrigid.ops.ransac import ransac_rigid
+
+        from .select import used_landmarks
+
+        used_src, used_tgt, _ = used_landmarks(src_l, tgt_l, weights, cfg.use_confidence)
+        num = int(used_src.shape[0])
+        need = max(cfg.min_trusted_landmarks, 3, math.ceil(cfg.rigid_rescue_min_fraction * num - 1e-9))
+        info = {"used": num, "required": need, "thresh": cfg.rigid_rescue_thresh, "motion": False, "kept": False,
+                "rejected_fit": {k: rejected.get(k) for k in ("landmarks_given", "landmarks_trusted", "trust_radius",
+                                                              "robust_scale")}}
+        if num < need:
+            info["reason"] = f"{num} used correspondences (< {need})"
+            return None, info
+        with warnings.catch_warnings():  # a degenerate set is reported below, by its inlier count
+            warnings.simplefilter("ignore")
+            found = ransac_rigid(used_src, used_tgt, inlier_thresh=cfg.rigid_rescue_thresh, seed=cfg.seed)
+        rot, trans = found.rot.to(src.dtype), found.trans.to(src.dtype)
+        cos = float(((torch.trace(rot) - 1) / 2).clamp(-1.0, 1.0))
+        info.update(inliers=int(found.num_inliers), angle_deg=math.degrees(math.acos(cos)),
+                    shift=float(trans.norm()))
+        if found.num_inliers < need:
+            info["reason"] = (f"at most {found.num_inliers} of {num} correspondences agree with one rigid motion to "
+                              f"within {cfg.rigid_rescue_thresh:g} (< {need})")
+            return None, info
+        moved_tgt = (tgt - trans) @ rot
+        moved_tgt_l = (tgt_l - trans) @ rot
+        result = NDPOptimizer(cfg).fit(src, moved_tgt, src_l, moved_tgt_l, weights)
+        trusted = result.diagnostics.get("landmarks_trusted")
+        info["landmarks_trusted"] = trusted
+        info["motion"] = True
+        if trusted is not None and trusted < cfg.min_trusted_landmarks:
+            info["reason"] = (f"the fit from the rigid motion ({info['inliers']} of {num} within "
+                              f"{cfg.rigid_rescue_thresh:g}; {info['angle_deg']:.1f} deg, shift {info['shift']:.3g}) "
+                              f"trusts only {trusted} landmarks too: chamfer-only from that motion")
+            return (rot, trans, moved_tgt, moved_tgt_l, None), info
+        info["kept"] = True
+        info["reason"] = (f"fitted from the correspondences' rigid motion ({info['inliers']} of {num} within "
+                          f"{cfg.rigid_rescue_thresh:g}; {info['angle_deg']:.1f} deg, shift {info['shift']:.3g}): "
+                          f"{trusted} landmarks trusted, against {rejected.get('landmarks_trusted')} from the "
+                          f"identity")
+        return (rot, trans, moved_tgt, moved_tgt_l, result), info
+
+    def _against_identity(self, src: torch.Tensor, tgt: torch.Tensor, src_l: torch.Tensor, tgt_l: torch.Tensor,
+                          weights: torch.Tensor, rescued: Deformation, cfg: NDPConfig):
+        """The guard of ``rigid_rescue``: chamfer-only NDP from the identity (what the fallback gives without the
+        rescue) against the rescued deformation ``rescued``, both on the pair as given, by the rule of
+        ndp/select.py with ``cfg``'s ratios (agreement within rigid_rescue_thresh). Returns (chamfer-only's
+        optimiser result, diagnostics with ``prefers_identity``): a wrong shared motion then cannot leave the
+        registration worse than the fallback it replaced, by the same test that guards every matched fit."""
+        from .select import fit_signals, prefer_chamfer, used_landmarks
+
+        plain = NDPOptimizer(self._chamfer_config()).fit(src, tgt)
+        used_src, used_tgt, _ = used_landmarks(src_l, tgt_l, weights, cfg.use_confidence)
+        signals = {name: fit_signals(src, tgt, warp, seed=cfg.seed, landmarks=(used_src, used_tgt),
+                                     radius=cfg.rigid_rescue_thresh)
+                   for name, warp in (("rescued", rescued.warp), ("identity", plain.deformation.warp))}
+        prefers = prefer_chamfer(signals["rescued"], signals["identity"], cfg.select_chamfer_ratio,
+                                 cfg.select_distortion_ratio, cfg.select_agreement_ratio)
+        return plain, {"signals": signals, "prefers_identity": bool(prefers)}
+
+    def fit(self, pair: PointCloudPair, correspondences: Optional[Correspondences] = None) -> Deformation:
+        """Fit the pyramid; ``deformation.diagnostics`` holds levels, iterations, losses, landmarks, fallback, seconds.
+        The deformation is the pyramid itself, or (``rigid_rescue``) a :class:`nonrigid.normalize.FramedDeformation`
+        of the pyramid fitted after the correspondences' rigid motion."""
         t0 = time.perf_counter()
         user_only = _only_user_landmarks(correspondences)
         cfg = self._config(correspondences is not None, user_only)
@@ -277,6 +349,8 @@ class NDPBackend:
                 fallback = (f"chamfer: {usable} usable correspondence(s) < min_trusted_landmarks="
                             f"{cfg.min_trusted_landmarks}")
         result = None
+        rescue = motion = None
+        landmark_cfg, tgt_given, tgt_l_given = cfg, tgt, tgt_l
         if fallback is None:
             result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
             trusted = result.diagnostics.get("landmarks_trusted")
@@ -284,6 +358,16 @@ class NDPBackend:
                 fallback = (f"chamfer: only {trusted} of {result.diagnostics['landmarks_given']} landmarks agree "
                             f"with the robust fit (residual < {result.diagnostics['trust_radius']:.4g} m; "
                             f"min_trusted_landmarks={cfg.min_trusted_landmarks})")
+                if cfg.rigid_rescue and not user_only:
+                    rescued, rescue = self._rigid_rescue(src, tgt, src_l, tgt_l, weights, cfg, result.diagnostics)
+                    if rescued is not None:
+                        # from here on the fit, the choice against chamfer-only and the fallback are made in the
+                        # frame of the matches' rigid motion; the deformation returned is that fit followed by the
+                        # motion, unless chamfer-only from the identity beats it (below)
+                        rot, trans, tgt, tgt_l, refit = rescued
+                        motion = (rot, trans)
+                        if refit is not None:
+                            result, fallback = refit, None
         selection = None
         if fallback is None and src_l is not None and cfg.select_against_chamfer and not user_only:
             chamfer_cfg = self._chamfer_config()
@@ -291,6 +375,7 @@ class NDPBackend:
                                                              chamfer_cfg)
             if selection["chosen"] == "chamfer":  # the report names the config the kept fit was made with
                 cfg, preset = chamfer_cfg, DEFAULT_CHAMFER_PRESET
+        rejected = None
         if fallback is not None:
             # Too few trustworthy matches: the result chamfer-only NDP gives (--matcher none), so that a bad
             # set of correspondences can never make the registration worse than ignoring it.
@@ -298,15 +383,36 @@ class NDPBackend:
             cfg = self._chamfer_config()
             preset = DEFAULT_CHAMFER_PRESET
             result = NDPOptimizer(cfg).fit(src, tgt)
-            warnings.warn(f"NDP: {fallback}; fitted without correspondences", RuntimeWarning, stacklevel=2)
+            if motion is None:
+                warnings.warn(f"NDP: {fallback}; fitted without correspondences", RuntimeWarning, stacklevel=2)
+        deformation = result.deformation
+        if motion is not None:
+            from nonrigid.normalize import FramedDeformation
+
+            deformation = FramedDeformation(deformation, 1.0, *motion)
+            plain, rescue["against_identity"] = self._against_identity(src, tgt_given, src_l, tgt_l_given, weights,
+                                                                       deformation, landmark_cfg)
+            if rescue["against_identity"]["prefers_identity"]:
+                # the rescued fit explains the surfaces clearly worse than chamfer-only from where the pair came
+                fallback = (f"chamfer: {rescue.get('reason')}; chamfer-only from the identity explains the surfaces "
+                            f"better (chamfer {rescue['against_identity']['signals']['identity']['chamfer']:.4g} "
+                            f"against {rescue['against_identity']['signals']['rescued']['chamfer']:.4g} m)")
+                rescue["selection"], selection, motion = selection, None, None
+                cfg, preset, result, deformation = self._chamfer_config(), DEFAULT_CHAMFER_PRESET, plain, \
+                    plain.deformation
+            elif fallback is not None:
+                fallback = f"chamfer from the correspondences' rigid motion: {rescue['reason']}"
+            if fallback is not None:
+                warnings.warn(f"NDP: {fallback}", RuntimeWarning, stacklevel=2)
         synchronize(self.device)
         if result.diagnostics.get("non_finite_levels"):
             # the optimiser keeps the last finite parameters; the pipeline stops the pair instead of
             # returning a deformation whose fit silently ended early
             raise NumericalError("deform", f"NDP loss became non-finite at pyramid level(s) "
                                            f"{result.diagnostics['non_finite_levels']}")
-        deformation = result.deformation
         diagnostics = dict(result.diagnostics)
+        if rescue is not None:
+            diagnostics["rigid_rescue"] = rescue
         if selection is not None:
             diagnostics["selection"] = selection
             if selection["chosen"] == "chamfer":

@@ -104,6 +104,18 @@ class NDPConfig:
     'trusted'; with fewer than this many the back-end refits chamfer-only (and says so). 0: never."""
     trust_factor: float = 2.0
     """See min_trusted_landmarks."""
+    rigid_rescue: bool = False
+    """Where the robust fit would fall back for too few trusted landmarks (min_trusted_landmarks), first try again
+    from the correspondences' rigid motion: RANSAC (nonrigid.ops.ransac_rigid, threshold rigid_rescue_thresh) over
+    the used correspondences; when at least max(min_trusted_landmarks, rigid_rescue_min_fraction · used) of them
+    agree with one motion, the target is moved into the source's frame by its inverse, the fit (and the choice
+    against chamfer-only) is made there, and the result is that fit followed by the motion (ndp/backend.py). A
+    large, mostly rigid motion makes the first robust scale so wide that the annealed fit never locks onto the
+    matches (docs/PRUNING.md); the fallback is kept when the refit trusts too few landmarks too."""
+    rigid_rescue_thresh: float = 0.1
+    """RANSAC inlier threshold of rigid_rescue (model units, metres)."""
+    rigid_rescue_min_fraction: float = 0.5
+    """rigid_rescue needs this fraction of the used correspondences to agree with one rigid motion."""
     select_against_chamfer: bool = False
     """With correspondences, also fit chamfer-only NDP and keep it instead when it explains the data clearly
     better without more distortion (ndp/select.py): the matches then cannot make a complete-surface pair worse."""
@@ -170,6 +182,10 @@ class NDPConfig:
                      "select_void_distortion_ratio"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
+        if not self.rigid_rescue_thresh > 0:
+            bad("rigid_rescue_thresh", f"must be > 0, got {self.rigid_rescue_thresh}")
+        if not 0 <= self.rigid_rescue_min_fraction <= 1:
+            bad("rigid_rescue_min_fraction", f"must be in [0, 1], got {self.rigid_rescue_min_fraction}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
             bad("trunc_cd", f"must be > 0 or null, got {self.trunc_cd}")
 
@@ -221,12 +237,15 @@ PRESETS: dict[str, dict] = {
     # pulling; fewer than 8 landmarks that agree with the result -> chamfer-only refit. Chosen on the
     # synthetic validation split (docs/PRUNING.md). Where the held-out test shows nothing (neither fit carries 8
     # held-out matches), chamfer-only is kept when at most 1.25x as distorted (validation rows, docs/PRUNING.md).
+    # Where the fit trusts too few matches, it is fitted again from the matches' RANSAC rigid motion when half of
+    # them share one (a large, mostly rigid motion the annealed fit never locks onto: docs/PRUNING.md).
     "robust": {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
         "select_agreement_ratio": 0.9, "select_holdout": True, "select_void_distortion_ratio": 1.25,
+        "rigid_rescue": True,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

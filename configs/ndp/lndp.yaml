@@ -39,6 +39,9 @@
 #   landmark_normalize: false
 #   min_trusted_landmarks: 0
 #   trust_factor: 2.0
+#   rigid_rescue: false
+#   rigid_rescue_thresh: 0.1
+#   rigid_rescue_min_fraction: 0.5
 #   select_against_chamfer: false
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0

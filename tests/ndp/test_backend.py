@@ -201,3 +201,88 @@ def test_robust_fit_with_clean_matches_keeps_them():
     assert all(b <= a for a, b in zip(scales, scales[1:])) and scales[-1] == preset("robust").landmark_scale
     with torch.no_grad():
         assert float((fitted.warp(pair.src) - gt).norm(dim=1).mean()) < 0.005
+
+
+def far_moved_pair(wrong: float = 0.5, angle_deg: float = 179.0, shift: float = 10.0):
+    """small_pair's target turned by ``angle_deg`` about z and shifted ``shift`` x (1, -0.5, 0.3) m, with 150
+    oracle matches of which a fraction ``wrong`` point at random target points: (pair, ground-truth positions,
+    correspondences)."""
+    import math
+
+    pair, gt = small_pair(300)
+    a = math.radians(angle_deg)
+    rot = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    trans = torch.tensor([1.0, -0.5, 0.3]) * shift
+    tgt, gt = pair.tgt @ rot.T + trans, gt @ rot.T + trans
+    corr = oracle_correspondences(pair.src, gt, torch.arange(0, 300, 2))
+    gen = torch.Generator().manual_seed(3)
+    bad = torch.rand(len(corr), generator=gen) < wrong
+    tgt_l = corr.tgt_points.clone()
+    tgt_l[bad] = tgt[torch.randint(0, 300, (int(bad.sum()),), generator=gen)]
+    corr = Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points, tgt_l, corr.confidence)
+    return PointCloudPair(src=pair.src, tgt=tgt), gt, corr
+
+
+def test_rigid_rescue_recovers_a_large_motion_the_robust_fit_falls_back_on(tmp_path):
+    """A half-turn and a 12 m shift with half of the matches wrong: the annealed fit from the identity trusts too
+    few matches (chamfer-only, 0.3 m off); from the matches' RANSAC motion the same back-end lands within 2 mm, and
+    the composed deformation (the fit, then the motion) saves, loads and warps like the one fitted."""
+    from nonrigid.normalize import FramedDeformation
+
+    pair, gt, corr = far_moved_pair()
+    options = {"max_iters": 60}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = NDPBackend({**options, "rigid_rescue": False}, device="cpu", seed=0).fit(pair, corr)
+        rescued = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)  # the robust preset: rescue on
+    with torch.no_grad():
+        epe = {name: float((d.warp(pair.src) - gt).norm(dim=1).mean()) for name, d in
+               (("plain", plain), ("rescued", rescued))}
+    assert plain.diagnostics["fallback"].startswith("chamfer: only") and epe["plain"] > 0.1, epe
+    info = rescued.diagnostics["rigid_rescue"]
+    assert info["motion"] and info["inliers"] >= info["required"] == 75 and info["used"] == 150
+    assert abs(info["angle_deg"] - 179.0) < 5.0 and not info["against_identity"]["prefers_identity"]
+    assert isinstance(rescued, FramedDeformation) and epe["rescued"] < 0.002, epe
+    rescued.save(tmp_path / "deformation.pt")
+    loaded = load_deformation(tmp_path / "deformation.pt")
+    with torch.no_grad():
+        assert torch.equal(loaded.warp(pair.src), rescued.warp(pair.src))
+    assert loaded.diagnostics["rigid_rescue"]["inliers"] == info["inliers"]
+
+
+def test_rigid_rescue_needs_most_matches_to_share_one_motion():
+    """70 % wrong matches: no rigid motion holds half of them, so the fallback stays the exact chamfer-only fit."""
+    pair, _, corr = far_moved_pair(wrong=0.7, angle_deg=170.0, shift=3.0)
+    options = {"max_iters": 20}
+    with pytest.warns(RuntimeWarning, match="fitted without correspondences"):
+        fitted = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+    chamfer = NDPBackend(options, device="cpu", seed=0).fit(pair, None)
+    info = fitted.diagnostics["rigid_rescue"]
+    assert not info["motion"] and info["inliers"] < info["required"] and "agree with one rigid motion" in info["reason"]
+    with torch.no_grad():
+        assert torch.equal(fitted.warp(pair.src), chamfer.warp(pair.src))
+
+
+def test_rigid_rescue_guard_prefers_chamfer_from_the_identity_over_a_wrong_motion():
+    """The guard against a wrong shared motion: the true deformation followed by a 90 degree turn about the
+    source's centre loses to chamfer-only from the identity on a pair that needs no turn; the true one does not."""
+    import math
+
+    from nonrigid.deformations import IDWDeformation
+    from nonrigid.normalize import FramedDeformation
+
+    pair, gt = small_pair(300)
+    idx = torch.arange(0, 300, 2)
+    backend = NDPBackend({"max_iters": 60}, device="cpu", seed=0)
+    cfg = backend._config(has_correspondences=True)
+    true = IDWDeformation.from_anchors(pair.src, gt - pair.src, k=1, radius=None)  # the source onto its truth
+    turn = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    verdicts = {}
+    for name, rot in (("right", torch.eye(3)), ("wrong", turn)):
+        rescued = FramedDeformation(true, 1.0, rot, pair.src.mean(0) - pair.src.mean(0) @ rot.T)
+        _, info = backend._against_identity(pair.src, pair.tgt, pair.src[idx], gt[idx], torch.ones(len(idx)),
+                                            rescued, cfg)
+        verdicts[name] = info["prefers_identity"]
+        assert set(info["signals"]) == {"rescued", "identity"}
+    assert verdicts == {"right": False, "wrong": True}, verdicts
+    assert math.isclose(cfg.rigid_rescue_thresh, 0.1)
