@@ -224,7 +224,7 @@ def far_moved_pair(wrong: float = 0.5, angle_deg: float = 179.0, shift: float = 
 
 
 def test_rigid_rescue_recovers_a_large_motion_the_robust_fit_falls_back_on(tmp_path):
-    """A half-turn and a 12 m shift with half of the matches wrong: the annealed fit from the identity trusts too
+    """A half-turn and an 11.6 m shift with half of the matches wrong: the annealed fit from the identity trusts too
     few matches (chamfer-only, 0.3 m off); from the matches' RANSAC motion the same back-end lands within 2 mm, and
     the composed deformation (the fit, then the motion) saves, loads and warps like the one fitted."""
     from nonrigid.normalize import FramedDeformation
