@@ -543,8 +543,10 @@ motion. The results page passes its config's ``match_thresh``."""
 
 def selection_record(backend: dict) -> Optional[dict]:
     """What a row's back-end chose and on what evidence, from ``diagnostics.backend``: the kept fit
-    (:func:`ndp.backend.kept_fit`), both fits' distortion and chamfer, and the held-out counts where that test ran.
-    None where no choice was made (no correspondences, another back-end)."""
+    (:func:`ndp.backend.kept_fit`), both fits' distortion and chamfer, the held-out counts where that test ran, and
+    the rigid rescue where it ran (``rigid_rescue``: matches used, within the motion, whether it was used and kept,
+    its angle, and whether the guard kept chamfer-only from the identity instead). None where no choice was made
+    (no correspondences, another back-end)."""
     from ndp.backend import kept_fit
 
     chosen = kept_fit(backend)
@@ -557,6 +559,10 @@ def selection_record(backend: dict) -> Optional[dict]:
     holdout = selection.get("holdout")
     if holdout is not None:
         record["holdout"] = {k: holdout.get(k) for k in ("held_out", "half_carries", "chamfer_carries", "void")}
+    rescue = backend.get("rigid_rescue")
+    if rescue is not None:  # the fit trusted too few matches and was tried again from their rigid motion
+        record["rigid_rescue"] = {k: rescue.get(k) for k in ("used", "inliers", "motion", "kept", "angle_deg")}
+        record["rigid_rescue"]["identity_kept"] = bool((rescue.get("against_identity") or {}).get("prefers_identity"))
     return record
 
 

@@ -201,6 +201,11 @@ def test_selection_record_reads_the_back_end_diagnostics():
                       "matched": {"chamfer": 0.1, "distortion": 0.03, "agreement": 0.09},
                       "chamfer": {"chamfer": 0.02, "distortion": 0.16, "agreement": 0.07},
                       "holdout": {"held_out": 114, "half_carries": 4, "chamfer_carries": 7, "void": None}}
+    rescue = {"used": 60, "inliers": 58, "required": 30, "motion": True, "kept": True, "angle_deg": 148.8,
+              "against_identity": {"prefers_identity": False, "signals": {}}}
+    record = selection_record({"selection": {"chosen": "matched", "signals": signals}, "rigid_rescue": rescue})
+    assert record["rigid_rescue"] == {"used": 60, "inliers": 58, "motion": True, "kept": True, "angle_deg": 148.8,
+                                      "identity_kept": False}
 
 
 def test_matcher_rows_are_what_the_matcher_plugins_return(page, inputs):
