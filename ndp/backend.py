@@ -68,9 +68,9 @@ class NDPBackend:
     (``run --landmarks`` with ``--matcher none``; the pipeline marks them in ``meta["landmarks"]``).
     With fewer than ``min_trusted_landmarks`` usable matches, or fewer that agree with the robust fit, it
     returns the chamfer-only fit of ``reference_consecutive`` with a warning and records why; with ``rigid_rescue``
-    (the ``robust`` preset) it first fits again from the matches' rigid motion where enough of them share one. ``loss: auto`` resolves to
-    chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The pipeline's
-    ``seed`` is used unless the options set ``seed``.
+    (the ``robust`` preset) it first fits again from the matches' rigid motion where enough of them share one.
+    ``loss: auto`` resolves to chamfer without landmarks and to landmark (mixed when ``w_cd > 0``) with them. The
+    pipeline's ``seed`` is used unless the options set ``seed``.
     """
 
     def __init__(self, options: Optional[dict] = None, *, device: torch.device | str = "cpu", seed: int = 0) -> None:
