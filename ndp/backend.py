@@ -266,6 +266,7 @@ class NDPBackend:
         ``kept`` False, ``motion`` True) when the fit from the motion trusts too few landmarks too.
         """
         from nonrigid.ops.ransac import ransac_rigid
+        from nonrigid.ops.se3 import rotation_angle
 
         from .select import used_landmarks
 
@@ -282,8 +283,7 @@ class NDPBackend:
             warnings.simplefilter("ignore")
             found = ransac_rigid(used_src, used_tgt, inlier_thresh=cfg.rigid_rescue_thresh, seed=cfg.seed)
         rot, trans = found.rot.to(src.dtype), found.trans.to(src.dtype)
-        cos = float(((torch.trace(rot) - 1) / 2).clamp(-1.0, 1.0))
-        info.update(inliers=int(found.num_inliers), angle_deg=math.degrees(math.acos(cos)),
+        info.update(inliers=int(found.num_inliers), angle_deg=math.degrees(float(rotation_angle(rot))),
                     shift=float(trans.norm()))
         if found.num_inliers < need:
             info["reason"] = (f"at most {found.num_inliers} of {num} correspondences agree with one rigid motion to "

@@ -38,8 +38,8 @@ from .fsutil import LOCK_NAME, append_jsonl, folder_lock, write_json, write_text
 from .metrics import mean_over_pairs
 from .pipeline import Pipeline, ensure_writable_dir, evaluate, pair_run_seed
 
-__all__ = ["read_results", "RowCache", "row_key", "defaults_digest", "summarize", "identity_metrics", "run_eval", "METRIC_KEYS",
-           "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
+__all__ = ["read_results", "RowCache", "row_key", "defaults_digest", "summarize", "identity_metrics", "run_eval",
+           "METRIC_KEYS", "HEADLINE_RULE", "parse_shard", "shard_from_env", "shard_folder", "shard_refs", "merge_shards"]
 
 METRIC_KEYS = ("EPE", "AccS", "AccR", "Outlier")
 
