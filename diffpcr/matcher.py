@@ -12,7 +12,10 @@ Options (``--set matcher.KEY=VALUE``):
 - ``threshold`` (0.2), ``mutual`` (true): correspondence extraction (defaults from the checkpoint config);
 - ``max_points``: cap on points per cloud fed to the network (default: the checkpoint's ``backbone.max_points``);
 - ``cap``: how a larger cloud is cut to it: ``grid`` (the default: an even spread that no seed changes) or
-  ``random`` (a subset seeded by (seed, pair name), as training draws).
+  ``random`` (a subset seeded by (seed, pair name), as training draws);
+- ``grid_offsets`` (1): match this many copies of the pair, each translated by a sub-voxel offset of the coarse
+  grid (``diffpcr.model.match_with_offsets``), and return all their matches: other superpoints per copy, so
+  more matches spread over the surfaces (docs/DIFFPCR.md, "More matches: shifted grids").
 
 ``oneshot`` is the same network with zero reverse steps: the Lepard head's matrix gives the correspondences (the
 paper's "0*" row; DESIGN.md "the Lepard-style baseline").
@@ -34,7 +37,7 @@ from nonrigid.io import pair_seed
 from nonrigid.types import Correspondences, PointCloudPair
 
 from .config import SamplerConfig
-from .model import DiffPCR, load_model, sample_and_extract
+from .model import DiffPCR, load_model, match_with_offsets
 from .preprocess import CAP_RULES
 
 __all__ = ["SHIPPED_WEIGHTS", "MatcherOptions", "default_weights", "DiffPCRMatcher", "OneShotMatcher"]
@@ -64,6 +67,9 @@ class MatcherOptions:
     against 51.4 / 51.3 % with seeds 0 / 1 on the 4DMatch-style ones, 20.9 against 20.1 / 20.2 % on the
     4DLoMatch-style ones) and it takes the seed out of the matches, which on a 1.35 M-vertex mesh moved the IR
     between 65.9 and 76.8 % (docs/EVALUATION.md)."""
+    grid_offsets: int = 1
+    """Copies of the pair matched, each translated as a whole by a sub-voxel offset of the coarse grid; their
+    matches are returned together (``diffpcr.model.match_with_offsets``). 1 = the pair alone."""
 
 
 def default_weights() -> Path:
@@ -108,6 +114,8 @@ class DiffPCRMatcher:
                            else int(self.options.max_points))
         if self.max_points < 1:
             raise InputError("matcher.max_points", f"must be >= 1, got {self.max_points}")
+        if int(self.options.grid_offsets) < 1:
+            raise InputError("matcher.grid_offsets", f"must be >= 1, got {self.options.grid_offsets}")
         if self.options.cap not in CAP_RULES:
             raise InputError("matcher.cap", f"must be one of {', '.join(CAP_RULES)}, got {self.options.cap!r}")
         # The sampler's compat flag changes what ``DiffPCR.sample`` returns; keep the model's config in step.
@@ -134,7 +142,7 @@ class DiffPCRMatcher:
         return {"weights": str(self.weights), "weights_sha256": self.weights_sha256, "steps": self._steps(),
                 "init": self.sampler.init if self._steps() else None, "eta": self.sampler.eta if self._steps() else None,
                 "threshold": self.threshold, "mutual": self.mutual, "max_points": self.max_points,
-                "cap": self.options.cap}
+                "cap": self.options.cap, "grid_offsets": int(self.options.grid_offsets)}
 
     def match(self, pair: PointCloudPair) -> Correspondences:
         """Correspondences between ``pair.src`` and ``pair.tgt`` (indices into them; points = superpoints).
@@ -142,10 +150,10 @@ class DiffPCRMatcher:
         Deterministic for (seed, pair name): the point subset, E^T and the σz terms come from that seed.
         """
         seed = pair_seed(pair.name, self.seed)
-        corr = sample_and_extract(self.model, pair, steps=self._steps(), eta=self.sampler.eta,
-                                  init=self.sampler.init, start_step=self.sampler.start_step,
-                                  threshold=self.threshold, mutual=self.mutual, max_points=self.max_points,
-                                  seed=seed, cap=self.options.cap, matcher=self.name).correspondences
+        corr = match_with_offsets(self.model, pair, int(self.options.grid_offsets), steps=self._steps(),
+                                  eta=self.sampler.eta, init=self.sampler.init, start_step=self.sampler.start_step,
+                                  threshold=self.threshold, mutual=self.mutual, max_points=self.max_points, seed=seed,
+                                  cap=self.options.cap, matcher=self.name)
         corr.meta["weights"] = str(self.weights)
         corr.meta["weights_sha256"] = self.weights_sha256
         return corr

@@ -21,6 +21,7 @@ objective, DDIM sampling, correspondence extraction and checkpoints.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import numbers
 import os
 import time
@@ -45,7 +46,8 @@ from .diffusion import CosineSchedule, ddim_sample, q_sample, sample_timesteps
 from .gt import coarse_gt_flow, gt_warp, mutual_nn_matrix
 from .lepard import InitialMatch, LepardHead
 from .losses import focal_loss, lepard_loss, mutual_matches, total_loss
-from .preprocess import CAP_RULES, KPBatch, build_batch, cap_indices, grid_cap_indices, used_upsample_levels
+from .preprocess import (CAP_RULES, KPBatch, build_batch, cap_indices, grid_cap_indices, level_grid_sizes,
+                         used_upsample_levels)
 from .types import CoarseFeatures
 
 __all__ = [
@@ -58,6 +60,8 @@ __all__ = [
     "PairMatch",
     "sample_and_extract",
     "match_pair",
+    "grid_offsets",
+    "match_with_offsets",
     "needs_find_unused_parameters",
     "CHECKPOINT_FORMAT",
     "Checkpoint",
@@ -483,6 +487,73 @@ def sample_and_extract(
 def match_pair(model: DiffPCR, pair: PointCloudPair, **options) -> Correspondences:
     """``sample_and_extract(model, pair, **options).correspondences``: the matches alone (same keyword arguments)."""
     return sample_and_extract(model, pair, **options).correspondences
+
+
+def _radical_inverse(index: int, base: int) -> float:
+    """The van der Corput radical inverse of ``index`` in ``base``: its digits mirrored about the point."""
+    value, scale = 0.0, 1.0 / base
+    while index > 0:
+        index, digit = divmod(index, base)
+        value += digit * scale
+        scale /= base
+    return value
+
+
+def grid_offsets(count: int, spacing: float) -> torch.Tensor:
+    """(count, 3) float64 translations: the first ``count`` points of the Halton sequence in bases 2, 3, 5 (the
+    first is the origin), times ``spacing``. With ``spacing`` the coarse voxel size, every further offset moves
+    the voxel lattice of the coarse level, and of the finer ones, by a different fraction of a voxel on each axis."""
+    if int(count) < 1:
+        raise ValueError(f"grid_offsets needs count >= 1, got {count}")
+    rows = [[_radical_inverse(k, b) for b in (2, 3, 5)] for k in range(int(count))]
+    return torch.tensor(rows, dtype=torch.float64) * float(spacing)
+
+
+def match_with_offsets(model: DiffPCR, pair: PointCloudPair, offsets: int, **options) -> Correspondences:
+    """The matches of ``offsets`` copies of ``pair``, each translated as a whole by one of :func:`grid_offsets`
+    (the coarse level's voxel size; the first copy is the pair itself), moved back and put together.
+
+    A translation of both clouds changes no distance between them, but it moves the voxel grids the backbone
+    subsamples on (their origin is a multiple of the voxel size, ``preprocess``): each copy has other superpoints,
+    so other nodes to match. Every copy goes through :func:`sample_and_extract` with the same ``options`` (seed
+    included). Rows are those of the first copy, then the second's, ...; a superpoint pair found by two copies
+    (the same positions) is kept once, with the higher confidence. ``meta`` is the first copy's, plus
+    ``grid_offsets`` (the count) and ``offset_counts`` (matches per copy before that merge). ``offsets`` = 1 is
+    :func:`match_pair`."""
+    offsets = int(offsets)
+    if offsets < 1:
+        raise ValueError(f"match_with_offsets needs offsets >= 1, got {offsets}")
+    if offsets == 1:
+        return match_pair(model, pair, **options)
+    spacing = level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
+    parts, counts = [], []
+    for delta in grid_offsets(offsets, spacing):
+        shift = delta.to(device=pair.src.device, dtype=pair.src.dtype)
+        moved = dataclasses.replace(pair, src=pair.src + shift, tgt=pair.tgt + shift)
+        corr = match_pair(model, moved, **options)
+        counts.append(len(corr))
+        parts.append(Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points - shift.to(corr.src_points),
+                                     corr.tgt_points - shift.to(corr.tgt_points), corr.confidence, corr.meta))
+    src_points = torch.cat([c.src_points for c in parts])
+    tgt_points = torch.cat([c.tgt_points for c in parts])
+    confidence = torch.cat([c.confidence for c in parts])
+    keep = _first_of_duplicates(torch.cat([src_points, tgt_points], dim=1), confidence)
+    meta = {**parts[0].meta, "grid_offsets": offsets, "offset_counts": counts}
+    return Correspondences(torch.cat([c.src_idx for c in parts])[keep], torch.cat([c.tgt_idx for c in parts])[keep],
+                           src_points[keep], tgt_points[keep], confidence[keep], meta)
+
+
+def _first_of_duplicates(rows: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """Indices (ascending) of one row per distinct ``rows`` (K, D) value: the one with the highest confidence,
+    the first of equals."""
+    if rows.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=rows.device)
+    _, inverse = torch.unique(rows, dim=0, return_inverse=True)
+    group = inverse.cpu().numpy()
+    order = np.lexsort((np.arange(len(group)), -confidence.detach().cpu().double().numpy(), group))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = group[order][1:] != group[order][:-1]
+    return torch.from_numpy(np.sort(order[first])).to(device=rows.device, dtype=torch.long)
 
 
 # ---------------------------------------------------------------------------------------------------------------

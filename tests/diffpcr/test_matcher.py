@@ -164,6 +164,7 @@ def test_grid_cap_takes_the_seed_out_of_a_capped_cloud(weights, pair_path):
     ({"colour": 1}, "colour"),
     ({"max_points": 0}, "matcher.max_points"),
     ({"cap": "farthest"}, "matcher.cap"),
+    ({"grid_offsets": 0}, "matcher.grid_offsets"),
 ])
 def test_bad_options_raise_input_error(weights, options, where):
     with pytest.raises(InputError, match=where.replace(".", r"\.")):
@@ -240,3 +241,69 @@ def test_run_command_bad_matcher_option_is_exit_code_2(weights, pair_path, tmp_p
     code = cli_main(["run", "--pair", str(pair_path), "--matcher", "diffpcr", "--set", f"matcher.weights={weights}",
                      "--set", "matcher.init=sideways", "--out", str(tmp_path / "x"), "--quiet"])
     assert code == 2 and "matcher.init" in capsys.readouterr().err
+
+
+def test_grid_offsets_are_the_halton_points_times_the_spacing():
+    from diffpcr.model import grid_offsets
+
+    want = np.array([[0, 0, 0], [1 / 2, 1 / 3, 1 / 5], [1 / 4, 2 / 3, 2 / 5], [3 / 4, 1 / 9, 3 / 5],
+                     [1 / 8, 4 / 9, 4 / 5], [5 / 8, 7 / 9, 1 / 25]])
+    np.testing.assert_allclose(grid_offsets(6, 0.08).numpy(), want * 0.08, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(grid_offsets(1, 0.5).numpy(), [[0, 0, 0]], atol=0)
+    with pytest.raises(ValueError, match="count >= 1"):
+        grid_offsets(0, 0.08)
+
+
+def test_first_of_duplicates_against_a_slow_twin():
+    from diffpcr.model import _first_of_duplicates
+
+    rng = np.random.default_rng(0)
+    rows = torch.from_numpy(rng.integers(0, 4, size=(200, 2)).astype(np.float64))
+    conf = torch.from_numpy(rng.integers(0, 3, size=200) / 3.0)
+    best = {}
+    for i in range(200):  # the highest confidence per distinct row, the first of equals
+        key = tuple(rows[i].tolist())
+        if key not in best or float(conf[i]) > float(conf[best[key]]):
+            best[key] = i
+    assert _first_of_duplicates(rows, conf).tolist() == sorted(best.values())
+    assert _first_of_duplicates(rows[:0], conf[:0]).tolist() == []
+
+
+def test_grid_offsets_option_matches_translated_copies_and_moves_them_back(weights, pair_path):
+    """``grid_offsets`` K: the first rows are the pair's own matches, the k-th copy's rows are the matches of the
+    pair translated by the k-th offset, moved back by it; 1 is the plain matcher."""
+    import dataclasses as dc
+
+    from diffpcr.model import grid_offsets, match_pair
+    from diffpcr.preprocess import level_grid_sizes
+
+    pair = load_4dmatch_npz(pair_path)
+    options = {"weights": str(weights), "steps": 2, "init": "backbone", "threshold": 0.0}
+    plain = build_matcher("diffpcr", options, seed=1).match(pair)
+    assert torch.equal(build_matcher("diffpcr", options | {"grid_offsets": 1}, seed=1).match(pair).src_points,
+                       plain.src_points)
+    matcher = build_matcher("diffpcr", options | {"grid_offsets": 3}, seed=1)
+    assert matcher.info()["grid_offsets"] == 3
+    corr = matcher.match(pair)
+    counts = corr.meta["offset_counts"]
+    assert corr.meta["grid_offsets"] == 3 and len(counts) == 3 and counts[0] == len(plain)
+    assert len(corr) <= sum(counts) and len(corr) > len(plain)
+    check_valid(corr, pair, 0.0)
+    assert torch.equal(corr.src_points[:len(plain)], plain.src_points)
+    assert torch.equal(corr.src_idx[:len(plain)], plain.src_idx)
+    cfg = matcher.model.cfg.backbone
+    shift = grid_offsets(3, level_grid_sizes(cfg)[cfg.coarse_level])[1].to(pair.src)
+    moved = dc.replace(pair, src=pair.src + shift, tgt=pair.tgt + shift)
+    second = match_pair(matcher.model, moved, steps=2, init="backbone", threshold=0.0, seed=matcher_seed(pair))
+    assert counts[1] == len(second)
+    assert not torch.equal(second.src_points - shift, plain.src_points[:len(second)]) or len(second) != len(plain)
+    rows = torch.cat([corr.src_points, corr.tgt_points], dim=1)
+    for s, t in zip(second.src_points - shift, second.tgt_points - shift):  # every row of copy 2 is in the result
+        assert float((rows - torch.cat([s, t])).abs().max(dim=1).values.min()) < 1e-6
+    assert len(torch.unique(rows, dim=0)) == len(corr)  # no superpoint pair twice
+
+
+def matcher_seed(pair):
+    from nonrigid.io import pair_seed
+
+    return pair_seed(pair.name, 1)
