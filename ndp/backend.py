@@ -354,7 +354,26 @@ class NDPBackend:
         if fallback is None:
             result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
             trusted = result.diagnostics.get("landmarks_trusted")
-            if trusted is not None and trusted < cfg.min_trusted_landmarks:
+            given = result.diagnostics.get("landmarks_given") or 0
+            if (trusted is not None and trusted >= cfg.min_trusted_landmarks and cfg.rigid_rescue and not user_only
+                    and trusted < cfg.rigid_rescue_trust_fraction * given):
+                # enough trusted landmarks for no fallback, but few of the many given: try the matches' rigid motion
+                # too, and keep what it gives only where it trusts more of them
+                rescued, rescue = self._rigid_rescue(src, tgt, src_l, tgt_l, weights, cfg, result.diagnostics)
+                rescue["trigger"] = (f"{trusted} of {given} landmarks trusted (< rigid_rescue_trust_fraction="
+                                     f"{cfg.rigid_rescue_trust_fraction:g})")
+                refit = rescued[4] if rescued is not None else None
+                refit_trusted = None if refit is None else refit.diagnostics.get("landmarks_trusted")
+                if refit_trusted is not None and refit_trusted > trusted:
+                    rot, trans, tgt, tgt_l, _ = rescued
+                    motion, result = (rot, trans), refit
+                else:
+                    rescue["kept"] = False
+                    rescue["reason"] = (f"{rescue.get('reason')}; the fit from the identity is kept "
+                                        f"({trusted} landmarks trusted"
+                                        + (f", against {refit_trusted} from the motion)" if refit_trusted is not None
+                                           else ")"))
+            elif trusted is not None and trusted < cfg.min_trusted_landmarks:
                 fallback = (f"chamfer: only {trusted} of {result.diagnostics['landmarks_given']} landmarks agree "
                             f"with the robust fit (residual < {result.diagnostics['trust_radius']:.4g} m; "
                             f"min_trusted_landmarks={cfg.min_trusted_landmarks})")

@@ -116,6 +116,11 @@ class NDPConfig:
     """RANSAC inlier threshold of rigid_rescue (model units, metres)."""
     rigid_rescue_min_fraction: float = 0.5
     """rigid_rescue needs this fraction of the used correspondences to agree with one rigid motion."""
+    rigid_rescue_trust_fraction: float = 0.0
+    """rigid_rescue also tries where the robust fit trusts enough landmarks for no fallback but fewer than this
+    fraction of those it was given (many matches, e.g. ``matcher.grid_offsets``, make an absolute count easy to
+    reach by chance). The rescued fit replaces the robust one only when it trusts more landmarks; the choice against
+    chamfer-only and the guard then run as for a rescue of a fallback. 0: only where it would fall back."""
     select_against_chamfer: bool = False
     """With correspondences, also fit chamfer-only NDP and keep it instead when it explains the data clearly
     better without more distortion (ndp/select.py): the matches then cannot make a complete-surface pair worse."""
@@ -186,6 +191,8 @@ class NDPConfig:
             bad("rigid_rescue_thresh", f"must be > 0, got {self.rigid_rescue_thresh}")
         if not 0 <= self.rigid_rescue_min_fraction <= 1:
             bad("rigid_rescue_min_fraction", f"must be in [0, 1], got {self.rigid_rescue_min_fraction}")
+        if not 0 <= self.rigid_rescue_trust_fraction <= 1:
+            bad("rigid_rescue_trust_fraction", f"must be in [0, 1], got {self.rigid_rescue_trust_fraction}")
         if self.trunc_cd is not None and not self.trunc_cd > 0:
             bad("trunc_cd", f"must be > 0 or null, got {self.trunc_cd}")
 

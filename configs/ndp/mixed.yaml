@@ -42,6 +42,7 @@
 #   rigid_rescue: false
 #   rigid_rescue_thresh: 0.1
 #   rigid_rescue_min_fraction: 0.5
+#   rigid_rescue_trust_fraction: 0.0
 #   select_against_chamfer: false
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0

@@ -286,3 +286,42 @@ def test_rigid_rescue_guard_prefers_chamfer_from_the_identity_over_a_wrong_motio
         assert set(info["signals"]) == {"rescued", "identity"}
     assert verdicts == {"right": False, "wrong": True}, verdicts
     assert math.isclose(cfg.rigid_rescue_thresh, 0.1)
+
+
+def test_rigid_rescue_trust_fraction_tries_the_motion_where_few_of_many_matches_are_trusted():
+    """With the fallback's count set low (2), the half-turn fit from the identity trusts 3 of 150 matches, enough to
+    keep it (0.3 m off); ``rigid_rescue_trust_fraction`` 0.2 tries the matches' motion there too, and keeps it since
+    its refit trusts far more matches: within 2 mm. At 0 the result is the fit from the identity, bit for bit."""
+    from nonrigid.normalize import FramedDeformation
+
+    pair, gt, corr = far_moved_pair()
+    options = {"max_iters": 60, "min_trusted_landmarks": 2}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+        plain = NDPBackend({**options, "rigid_rescue": False}, device="cpu", seed=0).fit(pair, corr)
+        on = NDPBackend({**options, "rigid_rescue_trust_fraction": 0.2}, device="cpu", seed=0).fit(pair, corr)
+    with torch.no_grad():
+        epe = {name: float((d.warp(pair.src) - gt).norm(dim=1).mean()) for name, d in
+               (("off", off), ("on", on))}
+        assert torch.equal(off.warp(pair.src), plain.warp(pair.src))
+    assert "rigid_rescue" not in off.diagnostics and 2 <= off.diagnostics["landmarks_trusted"] < 30
+    assert epe["off"] > 0.1 and epe["on"] < 0.002, epe
+    info = on.diagnostics["rigid_rescue"]
+    assert isinstance(on, FramedDeformation) and info["kept"] and "trusted" in info["trigger"]
+    assert info["landmarks_trusted"] > info["rejected_fit"]["landmarks_trusted"]
+
+
+def test_rigid_rescue_trust_fraction_keeps_the_fit_when_no_motion_is_shared():
+    """70 % wrong matches and the trigger on: no motion holds half of them, so the fit from the identity is kept
+    exactly as without the trigger, and the report says why."""
+    pair, _, corr = far_moved_pair(wrong=0.7, angle_deg=170.0, shift=3.0)
+    options = {"max_iters": 20, "min_trusted_landmarks": 1, "select_against_chamfer": False}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        off = NDPBackend({**options, "rigid_rescue": False}, device="cpu", seed=0).fit(pair, corr)
+        on = NDPBackend({**options, "rigid_rescue_trust_fraction": 1.0}, device="cpu", seed=0).fit(pair, corr)
+    info = on.diagnostics["rigid_rescue"]
+    assert not info["kept"] and "identity is kept" in info["reason"]
+    with torch.no_grad():
+        assert torch.equal(on.warp(pair.src), off.warp(pair.src))

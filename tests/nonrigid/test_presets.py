@@ -435,6 +435,8 @@ def test_unknown_keys_and_wrong_types_raise_input_error():
         ndp_preset("lndp", level=4)
     with pytest.raises(InputError, match="expected int"):
         ndp_preset("lndp", levels="four")
+    with pytest.raises(InputError, match=r"rigid_rescue_trust_fraction.*\[0, 1\]"):
+        ndp_preset("robust", rigid_rescue_trust_fraction=1.5)
     with pytest.raises(InputError, match="unknown option.*denoisr"):
         diffpcr_preset("small", denoisr={"n_layers": 2})
     with pytest.raises(InputError, match="unknown option.*n_layer"):
