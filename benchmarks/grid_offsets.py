@@ -110,8 +110,8 @@ def main(argv: Optional[list] = None) -> int:
               "offsets": offsets, "wall_s": time.perf_counter() - t0, "summary": summarise(rows), "rows": rows}
     write_json(Path(args.out), result)
     for group, per in result["summary"].items():
-        print(f"{group:>6}: " + "  ".join(f"K={k} IR {v['IR']:.1f} NFMR {v['NFMR']:.1f} n {v['num_correspondences']:.0f}"
-                                          for k, v in per.items()))
+        cells = (f"K={k} IR {v['IR']:.1f} NFMR {v['NFMR']:.1f} n {v['num_correspondences']:.0f}" for k, v in per.items())
+        print(f"{group:>6}: " + "  ".join(cells))
     print(f"wrote {args.out}")
     return 0
 

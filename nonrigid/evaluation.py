@@ -122,12 +122,13 @@ def row_key(**parts) -> str:
 
 def defaults_digest() -> str:
     """Changes whenever a code default that decides a pipeline result changes (the NDP config's defaults and its
-    presets, the pruner's settings, the pipeline's defaults): part of every cached row's key. The NDP defaults were
-    missing from it until 2026-12-23: a change of a dataclass default alone (the choice's ratios) kept the cached
-    rows of the old one."""
+    presets, the pruner's settings, the Diff-PCR matcher plugins' options, the pipeline's defaults): part of every
+    cached row's key. The NDP defaults were missing from it until 2026-12-23 (a change of a dataclass default alone,
+    the choice's ratios, kept the cached rows of the old one), the matcher's options until 2026-12-25."""
     import dataclasses
     import hashlib
 
+    from diffpcr import matcher as diffpcr_matcher
     from ndp.config import PRESETS, NDPConfig
 
     from .pipeline import DEFAULT_CONFIG
@@ -135,6 +136,7 @@ def defaults_digest() -> str:
 
     text = json.dumps({"presets": PRESETS, "ndp": NDPConfig().to_dict(),
                        "pruner": dataclasses.asdict(ConsistencyConfig()),
+                       "matcher": dataclasses.asdict(diffpcr_matcher.MatcherOptions()),
                        "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

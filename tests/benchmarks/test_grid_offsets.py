@@ -19,7 +19,8 @@ def test_summary_is_the_mean_per_group_and_k():
             {"group": "b", "offsets": 2, "IR": 70.0, "NFMR": 80.0, "num_correspondences": 18, "seconds": 4.0}]
     out = summarise(rows)
     assert out["a"]["1"] == {"IR": 20.0, "NFMR": 30.0, "num_correspondences": 6.0, "seconds": 2.0, "pairs": 2}
-    assert out["all"]["1"]["IR"] == pytest.approx(statistics.fmean([10.0, 30.0, 50.0])) and out["all"]["1"]["pairs"] == 3
+    assert out["all"]["1"]["IR"] == pytest.approx(statistics.fmean([10.0, 30.0, 50.0]))
+    assert out["all"]["1"]["pairs"] == 3
     assert out["b"]["2"]["num_correspondences"] == 18.0 and set(out) == {"a", "b", "all"}
 
 

@@ -484,3 +484,19 @@ def test_defaults_digest_follows_the_ndp_config_defaults(monkeypatch):
     original = ndp.config.NDPConfig.to_dict
     monkeypatch.setattr(ndp.config.NDPConfig, "to_dict", lambda self: {**original(self), "select_chamfer_ratio": 0.75})
     assert _defaults_digest() != before
+
+
+def test_defaults_digest_follows_the_matcher_options(monkeypatch):
+    """A changed default of the matcher plugins' options (e.g. ``grid_offsets``) re-keys cached pipeline rows too."""
+    import dataclasses
+
+    import diffpcr.matcher
+    from nonrigid.evaluation import defaults_digest as _defaults_digest
+
+    before = _defaults_digest()
+    more = dataclasses.make_dataclass("MatcherOptions", [("grid_offsets", int, 4)],
+                                      bases=(diffpcr.matcher.MatcherOptions,))
+    monkeypatch.setattr(diffpcr.matcher, "MatcherOptions", more)
+    assert _defaults_digest() != before
+    monkeypatch.undo()
+    assert _defaults_digest() == before
