@@ -105,7 +105,8 @@ class MatcherSetting:
 
     key: the row's id in results.json; label: its text on the page; steps: S reverse steps (0 = the Lepard
     matrix, ``oneshot``); init: "gaussian" or "backbone"; eta: DDIM η; ablation: use the checkpoint trained
-    without timestep conditioning.
+    without timestep conditioning; grid_offsets: copies of the pair matched on shifted grids
+    (``diffpcr.model.match_with_offsets``; 1 = the pair alone, sampled from the pair's one encoding).
     """
 
     key: str
@@ -114,6 +115,16 @@ class MatcherSetting:
     init: str = "gaussian"
     eta: float = 0.0
     ablation: bool = False
+    grid_offsets: int = 1
+
+
+def _setting_id(setting: MatcherSetting) -> dict:
+    """The setting as it enters a row's cache key: its fields, ``grid_offsets`` only when it is not 1 (so the rows
+    cached before that field existed keep their keys)."""
+    fields = dataclasses.asdict(setting)
+    if fields["grid_offsets"] == 1:
+        del fields["grid_offsets"]
+    return fields
 
 
 @dataclass(frozen=True)
@@ -124,6 +135,10 @@ class PipelineRowSpec:
     label: str
     matcher: dict
     backend: dict
+
+
+GRID_OFFSETS = 4
+"""The ``matcher.grid_offsets`` of the matcher table's shifted-grids row (docs/DIFFPCR.md, "More matches")."""
 
 
 def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSetting]:
@@ -139,7 +154,10 @@ def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSet
             for k in steps if k != s]
     out += [MatcherSetting(f"diffpcr_s{s}_backbone", f"diffpcr S={s}, backbone init", s, init="backbone"),
             MatcherSetting(f"diffpcr_s{s}_eta1", f"diffpcr S={s}, η=1", s, eta=1.0),
-            MatcherSetting(f"diffpcr_s{s}_no_t", f"diffpcr S={s}, no timestep conditioning", s, ablation=True)]
+            MatcherSetting(f"diffpcr_s{s}_no_t", f"diffpcr S={s}, no timestep conditioning", s, ablation=True),
+            MatcherSetting(f"diffpcr_s{s}_backbone_offsets{GRID_OFFSETS}",
+                           f"diffpcr S={s}, backbone init, {GRID_OFFSETS} grid offsets", s, init="backbone",
+                           grid_offsets=GRID_OFFSETS)]
     return out
 
 
@@ -391,6 +409,18 @@ def _sample_and_extract(model, coarse, pair, setting: MatcherSetting, seed: int,
     return match.correspondences, match.sample_s
 
 
+def _match_with_offsets(model, pair, setting: MatcherSetting, seed: int, device: torch.device):
+    """A shifted-grids setting: ``diffpcr.model.match_with_offsets``, the plugins' path for ``grid_offsets`` > 1.
+    (corr, seconds of the whole call)."""
+    from diffpcr.model import match_with_offsets
+
+    t0 = time.perf_counter()
+    corr = match_with_offsets(model, pair, setting.grid_offsets, steps=setting.steps, eta=setting.eta,
+                              init=setting.init, seed=int(seed))
+    synchronize(device)
+    return corr, time.perf_counter() - t0
+
+
 def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: list[MatcherSetting]) -> list[dict]:
     """One row per (pair, setting): IR, NFMR (%), num_correspondences, seconds (encode + sample + extract).
 
@@ -404,7 +434,7 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
             if s.ablation and run.ablation_sha is None:
                 continue
             keys[s.key] = _key(kind="matcher", dataset=dataset, pair=src.name, pair_sha=src.digest,
-                               setting=dataclasses.asdict(s),
+                               setting=_setting_id(s),
                                weights=run.ablation_sha if s.ablation else run.weights_sha,
                                seed=run.seed, device=str(run.device), io=run.opts.config["io"],
                                eval=run.opts.config["eval"])
@@ -426,9 +456,13 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
                 if s.ablation not in encoded:
                     encoded[s.ablation] = _encode(model, pair, seed, run.device)
                 coarse, encode_s = encoded[s.ablation]
-                corr, sample_s = _sample_and_extract(model, coarse, pair, s, seed, run.device)
-                row.update(status="ok", **correspondence_metrics(pair, corr, run.eval_cfg), encode_s=encode_s,
-                           sample_s=sample_s, seconds=encode_s + sample_s)
+                if s.grid_offsets > 1:  # every copy encoded on its own grids: the plugin's path, timed as a whole
+                    corr, seconds = _match_with_offsets(model, pair, s, seed, run.device)
+                    times = {"encode_s": None, "sample_s": None, "seconds": seconds}
+                else:
+                    corr, sample_s = _sample_and_extract(model, coarse, pair, s, seed, run.device)
+                    times = {"encode_s": encode_s, "sample_s": sample_s, "seconds": encode_s + sample_s}
+                row.update(status="ok", **correspondence_metrics(pair, corr, run.eval_cfg), **times)
             except Exception as exc:  # one bad pair must not stop the page
                 row.update(status="error", error=f"{type(exc).__name__}: {exc}",
                            traceback=traceback.format_exc(limit=3))
@@ -904,14 +938,15 @@ def _figures_module():
 
 def _steps_rows(sections: dict) -> list[dict]:
     """Points of the metric-vs-steps plot, η = 0: per GT section one line from the Gaussian start with oneshot at
-    steps 0, and one line "<section>, backbone init" from the backbone start (steps ≥ 1)."""
+    steps 0, and one line "<section>, backbone init" from the backbone start (steps ≥ 1); the shifted-grids row
+    is not a point of either."""
     rows = []
     for name, section in sections.items():
         matcher = section.get("matcher") if section.get("status") == "ok" else None
         if not matcher:
             continue
         for setting in matcher["settings"]:
-            if setting["eta"] != 0.0 or setting["ablation"]:
+            if setting["eta"] != 0.0 or setting["ablation"] or setting.get("grid_offsets", 1) != 1:
                 continue
             summary = matcher["summary"].get(setting["key"], {})
             if summary.get("IR") is None or summary.get("NFMR") is None:

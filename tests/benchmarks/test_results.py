@@ -144,6 +144,26 @@ def test_the_test_split_is_4dmatch_f_filtered_then_cut(page):
     assert info["split"] == "test" and info["dropped"] == 1 and info["examined"] == 3 and info["available"] == 4
 
 
+def test_shifted_grids_row_matches_more_and_keeps_the_old_rows_keys(page):
+    """The matcher table's grid-offsets row: the plugins' path with 4 copies (at least the matches of one grid from
+    the same start; the tiny model of this page may find none, test_matcher.py checks that copies add matches),
+    timed as a whole; a setting with one grid keys its cached rows as before the field existed."""
+    import dataclasses
+
+    from benchmarks.results import GRID_OFFSETS, MatcherSetting, _setting_id
+
+    matcher = page["results"]["sections"]["4dmatch"]["matcher"]
+    key = f"diffpcr_s20_backbone_offsets{GRID_OFFSETS}"
+    assert key in matcher["order"] and GRID_OFFSETS == 4
+    many, one = matcher["summary"][key], matcher["summary"]["diffpcr_s20_backbone"]
+    assert many["num_correspondences"] >= one["num_correspondences"] and many["seconds"] > 0
+    rows = [r for r in matcher["rows"] if r["setting"] == key]
+    assert rows and all(r["encode_s"] is None and r["seconds"] > 0 for r in rows)
+    plain = MatcherSetting("diffpcr_s20", "diffpcr S=20", 20)
+    assert _setting_id(plain) == {k: v for k, v in dataclasses.asdict(plain).items() if k != "grid_offsets"}
+    assert _setting_id(dataclasses.replace(plain, grid_offsets=4))["grid_offsets"] == 4
+
+
 def test_every_setting_has_a_row_per_pair_with_finite_metrics(page):
     matcher = page["results"]["sections"]["4dmatch"]["matcher"]
     keys = [s.key for s in matcher_settings([1, 2])]
