@@ -453,13 +453,13 @@ def matcher_table(run: _Run, dataset: str, pairs: list[PairSource], settings: li
                    "device": str(run.device)}
             try:
                 model = run.model(s.ablation)
-                if s.ablation not in encoded:
-                    encoded[s.ablation] = _encode(model, pair, seed, run.device)
-                coarse, encode_s = encoded[s.ablation]
                 if s.grid_offsets > 1:  # every copy encoded on its own grids: the plugin's path, timed as a whole
                     corr, seconds = _match_with_offsets(model, pair, s, seed, run.device)
                     times = {"encode_s": None, "sample_s": None, "seconds": seconds}
-                else:
+                else:  # the pair's one encoding, shared by every setting sampled from it
+                    if s.ablation not in encoded:
+                        encoded[s.ablation] = _encode(model, pair, seed, run.device)
+                    coarse, encode_s = encoded[s.ablation]
                     corr, sample_s = _sample_and_extract(model, coarse, pair, s, seed, run.device)
                     times = {"encode_s": encode_s, "sample_s": sample_s, "seconds": encode_s + sample_s}
                 row.update(status="ok", **correspondence_metrics(pair, corr, run.eval_cfg), **times)

@@ -307,6 +307,26 @@ class NDPBackend:
                           f"identity")
         return (rot, trans, moved_tgt, moved_tgt_l, result), info
 
+    def _rescue_where_few_trusted(self, src: torch.Tensor, tgt: torch.Tensor, src_l: torch.Tensor,
+                                  tgt_l: torch.Tensor, weights: torch.Tensor, cfg: NDPConfig, rejected: dict):
+        """``rigid_rescue_trust_fraction``: the rescue where the fit from the identity (its diagnostics ``rejected``)
+        trusts enough landmarks for no fallback but few of those given. Returns (what :meth:`_rigid_rescue` returns,
+        with a refit, diagnostics) where that refit trusts more landmarks than ``rejected``, else (None,
+        diagnostics with ``kept`` False): the fit from the identity stays."""
+        trusted, given = rejected.get("landmarks_trusted"), rejected.get("landmarks_given")
+        rescued, info = self._rigid_rescue(src, tgt, src_l, tgt_l, weights, cfg, rejected)
+        info["trigger"] = (f"{trusted} of {given} landmarks trusted (< rigid_rescue_trust_fraction="
+                           f"{cfg.rigid_rescue_trust_fraction:g})")
+        refit = rescued[4] if rescued is not None else None
+        refit_trusted = None if refit is None else refit.diagnostics.get("landmarks_trusted")
+        if refit_trusted is not None and refit_trusted > trusted:
+            return rescued, info
+        info["kept"] = False
+        against = f", against {refit_trusted} from the motion" if refit_trusted is not None else ""
+        info["reason"] = (f"{info.get('reason')}; the fit from the identity is kept ({trusted} landmarks "
+                          f"trusted{against})")
+        return None, info
+
     def _against_identity(self, src: torch.Tensor, tgt: torch.Tensor, src_l: torch.Tensor, tgt_l: torch.Tensor,
                           weights: torch.Tensor, rescued: Deformation, cfg: NDPConfig):
         """The guard of ``rigid_rescue``: chamfer-only NDP from the identity (what the fallback gives without the
@@ -354,26 +374,7 @@ class NDPBackend:
         if fallback is None:
             result = NDPOptimizer(cfg).fit(src, tgt, src_l, tgt_l, weights)
             trusted = result.diagnostics.get("landmarks_trusted")
-            given = result.diagnostics.get("landmarks_given") or 0
-            if (trusted is not None and trusted >= cfg.min_trusted_landmarks and cfg.rigid_rescue and not user_only
-                    and trusted < cfg.rigid_rescue_trust_fraction * given):
-                # enough trusted landmarks for no fallback, but few of the many given: try the matches' rigid motion
-                # too, and keep what it gives only where it trusts more of them
-                rescued, rescue = self._rigid_rescue(src, tgt, src_l, tgt_l, weights, cfg, result.diagnostics)
-                rescue["trigger"] = (f"{trusted} of {given} landmarks trusted (< rigid_rescue_trust_fraction="
-                                     f"{cfg.rigid_rescue_trust_fraction:g})")
-                refit = rescued[4] if rescued is not None else None
-                refit_trusted = None if refit is None else refit.diagnostics.get("landmarks_trusted")
-                if refit_trusted is not None and refit_trusted > trusted:
-                    rot, trans, tgt, tgt_l, _ = rescued
-                    motion, result = (rot, trans), refit
-                else:
-                    rescue["kept"] = False
-                    rescue["reason"] = (f"{rescue.get('reason')}; the fit from the identity is kept "
-                                        f"({trusted} landmarks trusted"
-                                        + (f", against {refit_trusted} from the motion)" if refit_trusted is not None
-                                           else ")"))
-            elif trusted is not None and trusted < cfg.min_trusted_landmarks:
+            if trusted is not None and trusted < cfg.min_trusted_landmarks:
                 fallback = (f"chamfer: only {trusted} of {result.diagnostics['landmarks_given']} landmarks agree "
                             f"with the robust fit (residual < {result.diagnostics['trust_radius']:.4g} m; "
                             f"min_trusted_landmarks={cfg.min_trusted_landmarks})")
@@ -387,6 +388,14 @@ class NDPBackend:
                         motion = (rot, trans)
                         if refit is not None:
                             result, fallback = refit, None
+            elif (cfg.rigid_rescue and not user_only and trusted is not None
+                  and trusted < cfg.rigid_rescue_trust_fraction * (result.diagnostics.get("landmarks_given") or 0)):
+                # enough trusted landmarks for no fallback, but few of the many given: the matches' rigid motion too
+                rescued, rescue = self._rescue_where_few_trusted(src, tgt, src_l, tgt_l, weights, cfg,
+                                                                 result.diagnostics)
+                if rescued is not None:
+                    rot, trans, tgt, tgt_l, result = rescued
+                    motion = (rot, trans)
         selection = None
         if fallback is None and src_l is not None and cfg.select_against_chamfer and not user_only:
             chamfer_cfg = self._chamfer_config()
