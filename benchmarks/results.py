@@ -157,6 +157,9 @@ def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSet
             MatcherSetting(f"diffpcr_s{s}_no_t", f"diffpcr S={s}, no timestep conditioning", s, ablation=True),
             MatcherSetting(f"diffpcr_s{s}_backbone_offsets{GRID_OFFSETS}",
                            f"diffpcr S={s}, backbone init, {GRID_OFFSETS} grid offsets", s, init="backbone",
+                           grid_offsets=GRID_OFFSETS),
+            # its one-shot twin, so the two heads are also compared with the plugins' default matching
+            MatcherSetting(f"oneshot_offsets{GRID_OFFSETS}", f"oneshot (0 steps), {GRID_OFFSETS} grid offsets", 0,
                            grid_offsets=GRID_OFFSETS)]
     return out
 
@@ -164,12 +167,18 @@ def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSet
 def pipeline_row_specs(weights: Path, ndp_options: dict, *, with_gt: bool = True,
                        lepard_file: Optional[Path] = None, diffpcr_init: Optional[str] = None) -> list[PipelineRowSpec]:
     """none+NDP, oneshot+NDP, diffpcr+NDP (20 steps, the checkpoint's start ``diffpcr_init``: named in the label),
-    gt+NDP (``with_gt``), Lepard's released matches+NDP (when ``lepard_file`` is given), CPD."""
+    gt+NDP (``with_gt``), Lepard's released matches+NDP (when ``lepard_file`` is given), CPD. The learned rows
+    match with the plugins' defaults; their labels name the default ``grid_offsets`` when it is not 1."""
+    from diffpcr.matcher import MatcherOptions
+
+    offsets = int(MatcherOptions().grid_offsets)
+    grids = f"{offsets} grid offsets" if offsets != 1 else ""
     ndp = {"name": "ndp", **ndp_options}
+    diffpcr_words = ", ".join(w for w in (f"S={REFERENCE_STEPS}", diffpcr_init and f"{diffpcr_init} init", grids) if w)
     rows = [PipelineRowSpec("none+ndp", "none + NDP (chamfer)", {"name": "none"}, ndp),
-            PipelineRowSpec("oneshot+ndp", "oneshot + NDP", {"name": "oneshot", "weights": str(weights)}, ndp),
-            PipelineRowSpec("diffpcr+ndp", f"diffpcr (S={REFERENCE_STEPS}"
-                            f"{', ' + diffpcr_init + ' init' if diffpcr_init else ''}) + NDP",
+            PipelineRowSpec("oneshot+ndp", f"oneshot{f' ({grids})' if grids else ''} + NDP",
+                            {"name": "oneshot", "weights": str(weights)}, ndp),
+            PipelineRowSpec("diffpcr+ndp", f"diffpcr ({diffpcr_words}) + NDP",
                             {"name": "diffpcr", "weights": str(weights), "steps": REFERENCE_STEPS}, ndp)]
     if with_gt:
         rows.append(PipelineRowSpec("gt+ndp", "gt + NDP (upper bound)", {"name": "gt"}, ndp))
@@ -1095,6 +1104,13 @@ def check_claims(results: dict) -> list[str]:
                 if a is not None and b is not None:
                     lines.append(f"{what} {metric} > oneshot {metric} on {name}: {'yes' if a > b else 'no'} "
                                  f"({a:.2f} vs {b:.2f})")
+        g = GRID_OFFSETS  # the two heads as the plugins match by default: both on shifted grids
+        for metric in ("IR", "NFMR"):
+            a = _summary(sections, name, "matcher", f"diffpcr_s{s}_backbone_offsets{g}").get(metric)
+            b = _summary(sections, name, "matcher", f"oneshot_offsets{g}").get(metric)
+            if a is not None and b is not None:
+                lines.append(f"diffpcr(S={s}, backbone init, {g} grid offsets) {metric} > oneshot ({g} grid offsets) "
+                             f"{metric} on {name}: {'yes' if a > b else 'no'} ({a:.2f} vs {b:.2f})")
         for suffix, what in (("", ""), ("_backbone", ", backbone init")):
             for metric in ("IR", "NFMR"):
                 diff = paired_difference(sections[name]["matcher"], f"diffpcr_s50{suffix}", f"diffpcr_s{s}{suffix}",

@@ -13,7 +13,8 @@ t), then turned by θ about its centroid c, q' = A(q − c) + c, with the ground
 t' = c − A c): the same non-rigid problem with exactly θ between the two views.
 
 Two variants, both the ``diffpcr`` matcher plugin with the shipped weights (or ``--weights``) and its stored
-defaults, scored by ``nonrigid.pipeline.correspondence_metrics`` (IR and NFMR, as ``nonrigid eval``):
+defaults, on the pair's own grid (``grid_offsets`` 1: the shifted grids add matches, not a different ratio of
+good ones, and cost four times the time; kept at 1 so figures from every shipped file compare), scored by ``nonrigid.pipeline.correspondence_metrics`` (IR and NFMR, as ``nonrigid eval``):
 - ``matcher``: the matcher on the turned pair as is;
 - ``rigid_init``: first ``nonrigid.pose.rigid_init`` with ``method = auto`` (what the pipeline runs for two
   geometry files, and for .npz pairs with ``--set rigid_init.method=auto``), the target moved into the source's
@@ -105,7 +106,7 @@ def evaluate_pairs(folders: list, pairs: int = 6, axes: int = 2, angles=ANGLES, 
     from nonrigid.pose import RigidInitConfig, rigid_init
 
     torch.set_num_threads(1)
-    options = {"weights": str(weights)} if weights else {}
+    options = {"grid_offsets": 1, **({"weights": str(weights)} if weights else {})}
     matcher = DiffPCRMatcher(options, device=torch.device("cpu"), seed=seed)
     rigid_cfg = RigidInitConfig(method="auto")
     chosen = _val_pairs(folders, pairs)
@@ -144,6 +145,7 @@ def evaluate_pairs(folders: list, pairs: int = 6, axes: int = 2, angles=ANGLES, 
             "axes_per_pair": int(axes), "seed": int(seed), "weights": str(matcher.weights),
             "weights_sha256": matcher.weights_sha256, "sampler": {"steps": matcher.sampler.steps,
                                                                   "init": matcher.sampler.init},
+            "grid_offsets": int(matcher.options.grid_offsets),
             "rows": rows}
 
 

@@ -13,7 +13,7 @@ Options (``--set matcher.KEY=VALUE``):
 - ``max_points``: cap on points per cloud fed to the network (default: the checkpoint's ``backbone.max_points``);
 - ``cap``: how a larger cloud is cut to it: ``grid`` (the default: an even spread that no seed changes) or
   ``random`` (a subset seeded by (seed, pair name), as training draws);
-- ``grid_offsets`` (1): match this many copies of the pair, each translated by a sub-voxel offset of the coarse
+- ``grid_offsets`` (4): match this many copies of the pair, each translated by a sub-voxel offset of the coarse
   grid (``diffpcr.model.match_with_offsets``), and return all their matches: other superpoints per copy, so
   more matches spread over the surfaces (docs/DIFFPCR.md, "More matches: shifted grids").
 
@@ -67,9 +67,12 @@ class MatcherOptions:
     against 51.4 / 51.3 % with seeds 0 / 1 on the 4DMatch-style ones, 20.9 against 20.1 / 20.2 % on the
     4DLoMatch-style ones) and it takes the seed out of the matches, which on a 1.35 M-vertex mesh moved the IR
     between 65.9 and 76.8 % (docs/EVALUATION.md)."""
-    grid_offsets: int = 1
+    grid_offsets: int = 4
     """Copies of the pair matched, each translated as a whole by a sub-voxel offset of the coarse grid; their
-    matches are returned together (``diffpcr.model.match_with_offsets``). 1 = the pair alone."""
+    matches are returned together (``diffpcr.model.match_with_offsets``). 1 = the pair alone. The default, 4, was
+    chosen on the 35 validation pairs (NFMR 56.0 -> 64.2 %, IR 45.7 -> 45.8 %, four times the matches and the
+    matcher's time) and, with the robust preset's ``rigid_rescue_trust_fraction``, on the 39 validation pipeline
+    rows (mean EPE 70.2 -> 64.6 mm; docs/DIFFPCR.md "More matches: shifted grids")."""
 
 
 def default_weights() -> Path:

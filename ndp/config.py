@@ -245,14 +245,16 @@ PRESETS: dict[str, dict] = {
     # synthetic validation split (docs/PRUNING.md). Where the held-out test shows nothing (neither fit carries 8
     # held-out matches), chamfer-only is kept when at most 1.25x as distorted (validation rows, docs/PRUNING.md).
     # Where the fit trusts too few matches, it is fitted again from the matches' RANSAC rigid motion when half of
-    # them share one (a large, mostly rigid motion the annealed fit never locks onto: docs/PRUNING.md).
+    # them share one (a large, mostly rigid motion the annealed fit never locks onto: docs/PRUNING.md), and also
+    # where it trusts fewer than a fifth of them (hundreds of matches from matcher.grid_offsets make the count of 8
+    # easy to reach by chance; 39 validation rows, docs/DIFFPCR.md "More matches: shifted grids").
     "robust": {
         "loss": "mixed", "levels": 10, "w_cd": 0.1, "trunc_cd": 0.25, "stop_loss": 1e-6,
         "landmark_loss": "geman_mcclure", "landmark_scale": 0.02, "landmark_scale_adaptive": 3.0,
         "landmark_scale_decay": 0.5, "landmark_normalize": True, "use_confidence": True,
         "min_trusted_landmarks": 8, "trust_factor": 2.0, "select_against_chamfer": True,
         "select_agreement_ratio": 0.9, "select_holdout": True, "select_void_distortion_ratio": 1.25,
-        "rigid_rescue": True,
+        "rigid_rescue": True, "rigid_rescue_trust_fraction": 0.2,
     },
     # User landmarks without a matcher (run --landmarks, --matcher none): the chamfer fit of
     # reference_consecutive with the landmarks as a plain l2 term, the chamfer weighted 0.1. A handful of

@@ -42,7 +42,7 @@
 #   rigid_rescue: true  *
 #   rigid_rescue_thresh: 0.1
 #   rigid_rescue_min_fraction: 0.5
-#   rigid_rescue_trust_fraction: 0.0
+#   rigid_rescue_trust_fraction: 0.2  *
 #   select_against_chamfer: true  *
 #   select_chamfer_ratio: 0.5
 #   select_distortion_ratio: 1.0

@@ -16,8 +16,9 @@ import pytest
 import torch
 
 from diffpcr.model import save_checkpoint
-from benchmarks.results import (CACTUS_POSE_PAIRS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs, check_claims,
-                                matcher_settings, paired_difference, render_page, selection_record)
+from benchmarks.results import (CACTUS_POSE_PAIRS, GRID_OFFSETS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs,
+                                check_claims, matcher_settings, paired_difference, pipeline_row_specs, render_page,
+                                selection_record)
 from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
@@ -162,6 +163,20 @@ def test_shifted_grids_row_matches_more_and_keeps_the_old_rows_keys(page):
     plain = MatcherSetting("diffpcr_s20", "diffpcr S=20", 20)
     assert _setting_id(plain) == {k: v for k, v in dataclasses.asdict(plain).items() if k != "grid_offsets"}
     assert _setting_id(dataclasses.replace(plain, grid_offsets=4))["grid_offsets"] == 4
+
+
+def test_pipeline_labels_name_the_plugins_default_grid_offsets(monkeypatch):
+    """The learned pipeline rows match with the plugins' defaults, so their labels say how many grids that is."""
+    import diffpcr.matcher as plugin
+
+    labels = {s.key: s.label for s in pipeline_row_specs(Path("w.pt"), {}, diffpcr_init="backbone")}
+    g = plugin.MatcherOptions().grid_offsets
+    assert labels["oneshot+ndp"] == f"oneshot ({g} grid offsets) + NDP"
+    assert labels["diffpcr+ndp"] == f"diffpcr (S={REFERENCE_STEPS}, backbone init, {g} grid offsets) + NDP"
+    monkeypatch.setattr(plugin, "MatcherOptions", dataclasses.make_dataclass(
+        "MatcherOptions", [("grid_offsets", int, 1)]))
+    labels = {s.key: s.label for s in pipeline_row_specs(Path("w.pt"), {})}
+    assert labels["oneshot+ndp"] == "oneshot + NDP" and labels["diffpcr+ndp"] == f"diffpcr (S={REFERENCE_STEPS}) + NDP"
 
 
 def test_every_setting_has_a_row_per_pair_with_finite_metrics(page):
@@ -373,6 +388,15 @@ def test_claims_follow_the_numbers():
     assert f"diffpcr(S={s}) IR > oneshot IR on 4dmatch: yes (55.00 vs 50.00)" in claims
     assert f"diffpcr(S={s}) NFMR > oneshot NFMR on 4dmatch: no (58.00 vs 60.00)" in claims
     assert not any("S=50" in c for c in claims)  # no per-pair rows: no paired difference, so no claim
+    assert not any("grid offsets" in c for c in claims)  # no shifted-grids rows: no claim about them
+    g = GRID_OFFSETS
+    shifted = _results_with({f"oneshot_offsets{g}": (46.0, 55.0), f"diffpcr_s{s}_backbone_offsets{g}": (45.0, 58.0)},
+                            {})
+    assert check_claims(shifted) == [
+        f"diffpcr(S={s}, backbone init, {g} grid offsets) IR > oneshot ({g} grid offsets) IR on 4dmatch: no "
+        "(45.00 vs 46.00)",
+        f"diffpcr(S={s}, backbone init, {g} grid offsets) NFMR > oneshot ({g} grid offsets) NFMR on 4dmatch: yes "
+        "(58.00 vs 55.00)"]
     # S=50 against S=20 on the same three pairs: IR lower by 1, 2 and 2.5 points (paired), NFMR 1 point higher
     rows = [{"setting": k, "pair": f"p{i}", "status": "ok", "IR": ir, "NFMR": nfmr}
             for i, (a, b) in enumerate(((55.0, 54.0), (50.0, 48.0), (60.0, 57.5)))

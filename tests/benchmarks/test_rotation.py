@@ -39,3 +39,20 @@ def test_summary_means_per_variant_and_angle():
     s = summarise(rows)
     assert s["matcher"]["90"]["IR"] == 20.0 and s["rigid_init"]["0"]["NFMR"] == 40.0
     assert s["matcher"]["0"]["IR_std"] == 10.0 and s["matcher"]["0"]["cases"] == 2
+
+
+def test_evaluate_pairs_matches_on_the_pairs_own_grid(tmp_path):
+    """End to end on a tiny model: a row per (angle, axis, variant), the plugin on one grid whatever its default
+    (so the figures of every shipped file compare), and that recorded."""
+    from benchmarks.rotation import VARIANTS, evaluate_pairs
+    from diffpcr.model import save_checkpoint
+    from tests.helpers import tiny_model
+
+    weights = save_checkpoint(tmp_path / "tiny.pt", tiny_model())
+    (tmp_path / "s4dm" / "val" / "shape").mkdir(parents=True)
+    make_pair_npz(tmp_path / "s4dm" / "val" / "shape" / "pair.npz", n=300, seed=2)
+    out = evaluate_pairs([tmp_path / "s4dm"], pairs=1, axes=1, angles=(0.0, 90.0), weights=str(weights), quiet=True)
+    assert out["grid_offsets"] == 1 and out["pairs"] == ["s4dm/shape/pair.npz"]
+    assert len(out["rows"]) == 2 * len(VARIANTS)
+    assert {(r["angle_deg"], r["variant"]) for r in out["rows"]} == {(a, v) for a in (0.0, 90.0) for v in VARIANTS}
+    assert all(0.0 <= r["IR"] <= 100.0 and r["seconds"] > 0 for r in out["rows"])

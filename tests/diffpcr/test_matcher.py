@@ -79,7 +79,7 @@ def _backbone_run(weights, pair, eta, seed):
     """The whole matrix Ê_0 (every entry kept, row-major) from the backbone start (E^T = the Lepard matrix, so no
     random draw for it)."""
     options = {"weights": str(weights), "steps": 3, "init": "backbone", "eta": eta, "threshold": -1e9,
-               "mutual": False}
+               "mutual": False, "grid_offsets": 1}
     return build_matcher("diffpcr", options, seed=seed).match(pair)
 
 
@@ -108,7 +108,7 @@ def test_eta_1_is_ancestral_ddpm_sampling(weights, pair_path):
 
     pair = load_4dmatch_npz(pair_path)
     matcher = build_matcher("diffpcr", {"weights": str(weights), "steps": 3, "init": "backbone", "eta": 1.0,
-                                        "threshold": -1e9, "mutual": False}, seed=1)
+                                        "threshold": -1e9, "mutual": False, "grid_offsets": 1}, seed=1)
     got = matcher.match(pair)
     model = matcher.model
     coarse, gen = encode_pair(model, pair, matcher.max_points, pair_seed(pair.name, 1))
@@ -204,8 +204,14 @@ def test_shipped_weights_load_and_match():
     check_valid(corr, pair, matcher.threshold)
     assert corr.meta["matcher"] == "diffpcr" and corr.meta["steps"] == matcher.sampler.steps
     assert corr.meta["weights"] == str(SHIPPED_WEIGHTS)
-    # mutual matches: no source or target superpoint twice
-    assert len(torch.unique(corr.src_points, dim=0)) == len(corr) == len(torch.unique(corr.tgt_points, dim=0))
+    # the default: 4 copies on shifted grids; within each copy's rows, mutual matches (no superpoint twice)
+    counts = corr.meta["offset_counts"]
+    assert corr.meta["grid_offsets"] == 4 == len(counts) and len(corr) <= sum(counts)
+    first = slice(0, counts[0])
+    assert len(torch.unique(corr.src_points[first], dim=0)) == counts[0] == len(torch.unique(corr.tgt_points[first],
+                                                                                            dim=0))
+    # and no (source, target) pair twice over all copies
+    assert len(torch.unique(torch.cat([corr.src_points, corr.tgt_points], dim=1), dim=0)) == len(corr)
     # trained, not random: a random pairing of these superpoints is right about 1 % of the time
     rot, trans = pair.gt_rigid()
     gt_tgt = coarse_gt_target(corr.src_points, pair.src, pair.gt_s2t_flow, rot, trans)
@@ -279,9 +285,9 @@ def test_grid_offsets_option_matches_translated_copies_and_moves_them_back(weigh
 
     pair = load_4dmatch_npz(pair_path)
     options = {"weights": str(weights), "steps": 2, "init": "backbone", "threshold": 0.0}
-    plain = build_matcher("diffpcr", options, seed=1).match(pair)
-    assert torch.equal(build_matcher("diffpcr", options | {"grid_offsets": 1}, seed=1).match(pair).src_points,
-                       plain.src_points)
+    plain = build_matcher("diffpcr", options | {"grid_offsets": 1}, seed=1).match(pair)
+    assert torch.equal(match_pair(build_matcher("diffpcr", options, seed=1).model, pair, steps=2, init="backbone",
+                                  threshold=0.0, seed=matcher_seed(pair)).src_points, plain.src_points)
     matcher = build_matcher("diffpcr", options | {"grid_offsets": 3}, seed=1)
     assert matcher.info()["grid_offsets"] == 3
     corr = matcher.match(pair)

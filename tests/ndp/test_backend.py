@@ -298,9 +298,9 @@ def test_rigid_rescue_trust_fraction_tries_the_motion_where_few_of_many_matches_
     options = {"max_iters": 60, "min_trusted_landmarks": 2}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        off = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)
+        off = NDPBackend({**options, "rigid_rescue_trust_fraction": 0.0}, device="cpu", seed=0).fit(pair, corr)
         plain = NDPBackend({**options, "rigid_rescue": False}, device="cpu", seed=0).fit(pair, corr)
-        on = NDPBackend({**options, "rigid_rescue_trust_fraction": 0.2}, device="cpu", seed=0).fit(pair, corr)
+        on = NDPBackend(options, device="cpu", seed=0).fit(pair, corr)  # the robust preset's default: 0.2
     with torch.no_grad():
         epe = {name: float((d.warp(pair.src) - gt).norm(dim=1).mean()) for name, d in
                (("off", off), ("on", on))}
