@@ -15,7 +15,9 @@ Options (``--set matcher.KEY=VALUE``):
   ``random`` (a subset seeded by (seed, pair name), as training draws);
 - ``grid_offsets`` (4): match this many copies of the pair, each translated by a sub-voxel offset of the coarse
   grid (``diffpcr.model.match_with_offsets``), and return all their matches: other superpoints per copy, so
-  more matches spread over the surfaces (docs/DIFFPCR.md, "More matches: shifted grids").
+  more matches spread over the surfaces (docs/DIFFPCR.md, "More matches: shifted grids");
+- ``grid_support`` (0), ``grid_support_radius`` (0.5 coarse voxels): keep only the matches that that fraction of
+  the other copies repeat within the radius in both clouds (docs/DIFFPCR.md, "Matches the grids agree on").
 
 ``oneshot`` is the same network with zero reverse steps: the Lepard head's matrix gives the correspondences (the
 paper's "0*" row; DESIGN.md "the Lepard-style baseline").
@@ -73,6 +75,11 @@ class MatcherOptions:
     chosen on the 35 validation pairs (NFMR 56.0 -> 64.2 %, IR 45.7 -> 45.8 %, four times the matches and the
     matcher's time) and, with the robust preset's ``rigid_rescue_trust_fraction``, on the 39 validation pipeline
     rows (mean EPE 70.2 -> 64.6 mm; docs/DIFFPCR.md "More matches: shifted grids")."""
+    grid_support: float = 0.0
+    """With ``grid_offsets`` K > 1: keep only the matches that at least ⌈q · (K − 1)⌉ of the other copies repeat
+    within ``grid_support_radius`` in both clouds (``diffpcr.model.merge_copies``). 0 = keep every match."""
+    grid_support_radius: float = 0.5
+    """The radius of ``grid_support``, in coarse voxels (0.5: 0.04 m for the shipped weights)."""
 
 
 def default_weights() -> Path:
@@ -119,6 +126,10 @@ class DiffPCRMatcher:
             raise InputError("matcher.max_points", f"must be >= 1, got {self.max_points}")
         if int(self.options.grid_offsets) < 1:
             raise InputError("matcher.grid_offsets", f"must be >= 1, got {self.options.grid_offsets}")
+        if not 0.0 <= float(self.options.grid_support) <= 1.0:
+            raise InputError("matcher.grid_support", f"must lie in [0, 1], got {self.options.grid_support}")
+        if not float(self.options.grid_support_radius) > 0.0:
+            raise InputError("matcher.grid_support_radius", f"must be > 0, got {self.options.grid_support_radius}")
         if self.options.cap not in CAP_RULES:
             raise InputError("matcher.cap", f"must be one of {', '.join(CAP_RULES)}, got {self.options.cap!r}")
         # The sampler's compat flag changes what ``DiffPCR.sample`` returns; keep the model's config in step.
@@ -145,18 +156,26 @@ class DiffPCRMatcher:
         return {"weights": str(self.weights), "weights_sha256": self.weights_sha256, "steps": self._steps(),
                 "init": self.sampler.init if self._steps() else None, "eta": self.sampler.eta if self._steps() else None,
                 "threshold": self.threshold, "mutual": self.mutual, "max_points": self.max_points,
-                "cap": self.options.cap, "grid_offsets": int(self.options.grid_offsets)}
+                "cap": self.options.cap, "grid_offsets": int(self.options.grid_offsets),
+                "grid_support": float(self.options.grid_support),
+                "grid_support_radius": float(self.options.grid_support_radius)}
+
+    def match_kwargs(self, pair: PointCloudPair) -> dict:
+        """The keyword arguments of ``diffpcr.model.match_pair`` for one copy of ``pair`` (sampler, extraction, cap
+        and the pair's seed), as :meth:`match` passes them: for code that matches the copies itself."""
+        return dict(steps=self._steps(), eta=self.sampler.eta, init=self.sampler.init,
+                    start_step=self.sampler.start_step, threshold=self.threshold, mutual=self.mutual,
+                    max_points=self.max_points, seed=pair_seed(pair.name, self.seed), cap=self.options.cap,
+                    matcher=self.name)
 
     def match(self, pair: PointCloudPair) -> Correspondences:
         """Correspondences between ``pair.src`` and ``pair.tgt`` (indices into them; points = superpoints).
 
         Deterministic for (seed, pair name): the point subset, E^T and the σz terms come from that seed.
         """
-        seed = pair_seed(pair.name, self.seed)
-        corr = match_with_offsets(self.model, pair, int(self.options.grid_offsets), steps=self._steps(),
-                                  eta=self.sampler.eta, init=self.sampler.init, start_step=self.sampler.start_step,
-                                  threshold=self.threshold, mutual=self.mutual, max_points=self.max_points, seed=seed,
-                                  cap=self.options.cap, matcher=self.name)
+        corr = match_with_offsets(self.model, pair, int(self.options.grid_offsets),
+                                  support=float(self.options.grid_support),
+                                  support_radius=float(self.options.grid_support_radius), **self.match_kwargs(pair))
         corr.meta["weights"] = str(self.weights)
         corr.meta["weights_sha256"] = self.weights_sha256
         return corr

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import numbers
 import os
 import time
@@ -62,6 +63,9 @@ __all__ = [
     "match_pair",
     "grid_offsets",
     "match_with_offsets",
+    "offset_copies",
+    "merge_copies",
+    "grid_support",
     "needs_find_unused_parameters",
     "CHECKPOINT_FORMAT",
     "Checkpoint",
@@ -509,38 +513,92 @@ def grid_offsets(count: int, spacing: float) -> torch.Tensor:
     return torch.tensor(rows, dtype=torch.float64) * float(spacing)
 
 
-def match_with_offsets(model: DiffPCR, pair: PointCloudPair, offsets: int, **options) -> Correspondences:
-    """The matches of ``offsets`` copies of ``pair``, each translated as a whole by one of :func:`grid_offsets`
-    (the coarse level's voxel size; the first copy is the pair itself), moved back and put together.
+def offset_copies(model: DiffPCR, pair: PointCloudPair, offsets: int, start: int = 0,
+                  **options) -> list[Correspondences]:
+    """The matches of copies ``start`` .. ``offsets`` − 1 of ``pair``, the k-th translated as a whole by the k-th
+    of :func:`grid_offsets` (the coarse level's voxel size; copy 0 is the pair itself), matched by
+    :func:`match_pair` with the same ``options`` (seed included) and moved back. The offsets are a sequence, so
+    the first k copies of any count are the same copies."""
+    offsets = int(offsets)
+    if offsets < 1 or not 0 <= int(start) < offsets:
+        raise ValueError(f"offset_copies needs offsets >= 1 and 0 <= start < offsets, got {offsets}, {start}")
+    spacing = level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
+    parts = []
+    for delta in grid_offsets(offsets, spacing)[int(start):]:
+        shift = delta.to(device=pair.src.device, dtype=pair.src.dtype)
+        moved = dataclasses.replace(pair, src=pair.src + shift, tgt=pair.tgt + shift)
+        corr = match_pair(model, moved, **options)
+        parts.append(Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points - shift.to(corr.src_points),
+                                     corr.tgt_points - shift.to(corr.tgt_points), corr.confidence, corr.meta))
+    return parts
+
+
+def grid_support(src_points: torch.Tensor, tgt_points: torch.Tensor, copy: torch.Tensor, radius: float,
+                 chunk: int = 1024) -> torch.Tensor:
+    """(N,) long: for every match i, the number of *other* copies c (``copy`` (N,) long, the copy of each match)
+    with at least one match j of copy c within ``radius`` of match i in both clouds:
+    ‖src_j − src_i‖ < radius and ‖tgt_j − tgt_i‖ < radius. Rows ``chunk`` at a time (memory chunk × N)."""
+    n = int(src_points.shape[0])
+    out = torch.zeros(n, dtype=torch.long, device=src_points.device)
+    if n == 0:
+        return out
+    copies = int(copy.max()) + 1
+    for start in range(0, n, int(chunk)):
+        stop = min(n, start + int(chunk))
+        near = ((torch.cdist(src_points[start:stop], src_points) < radius)
+                & (torch.cdist(tgt_points[start:stop], tgt_points) < radius))
+        hits = torch.zeros(stop - start, copies, dtype=torch.float32, device=src_points.device)
+        hits.index_add_(1, copy, near.to(torch.float32))
+        hits[torch.arange(stop - start, device=hits.device), copy[start:stop]] = 0  # its own copy does not count
+        out[start:stop] = (hits > 0).sum(1)
+    return out
+
+
+def merge_copies(parts: list[Correspondences], support: float = 0.0, support_radius: float = 0.0) -> Correspondences:
+    """The matches of the copies of :func:`offset_copies` put together: rows of the first copy, then the second's,
+    ...; a superpoint pair found by two copies (the same positions) kept once, with the higher confidence.
+
+    ``support`` q > 0 first keeps only the matches that at least ⌈q · (copies − 1)⌉ other copies repeat
+    (:func:`grid_support` within ``support_radius``, in the clouds' units): a match that only one grid gives is
+    likelier to be wrong than one the other grids find again. ``meta`` is the first copy's, plus ``grid_offsets``
+    (the count), ``offset_counts`` (matches per copy) and, with a support, ``grid_support`` (the fraction, the
+    radius, the copies needed, the matches given and those the test kept, before duplicates are merged)."""
+    if not parts:
+        raise ValueError("merge_copies needs at least one copy")
+    src_points = torch.cat([c.src_points for c in parts])
+    tgt_points = torch.cat([c.tgt_points for c in parts])
+    confidence = torch.cat([c.confidence for c in parts])
+    src_idx, tgt_idx = torch.cat([c.src_idx for c in parts]), torch.cat([c.tgt_idx for c in parts])
+    meta = {**parts[0].meta, "grid_offsets": len(parts), "offset_counts": [len(c) for c in parts]}
+    rows = torch.arange(src_points.shape[0], device=src_points.device)
+    if support > 0:
+        copy = torch.cat([torch.full((len(c),), k, dtype=torch.long, device=src_points.device)
+                          for k, c in enumerate(parts)])
+        need = math.ceil(float(support) * (len(parts) - 1) - 1e-9)
+        counts = grid_support(src_points, tgt_points, copy, float(support_radius))
+        rows = rows[counts >= need]
+        meta["grid_support"] = {"fraction": float(support), "radius": float(support_radius), "copies_needed": need,
+                                "given": int(src_points.shape[0]), "kept": int(rows.numel())}
+    keep = rows[_first_of_duplicates(torch.cat([src_points[rows], tgt_points[rows]], dim=1), confidence[rows])]
+    return Correspondences(src_idx[keep], tgt_idx[keep], src_points[keep], tgt_points[keep], confidence[keep], meta)
+
+
+def match_with_offsets(model: DiffPCR, pair: PointCloudPair, offsets: int, support: float = 0.0,
+                       support_radius: float = 0.5, **options) -> Correspondences:
+    """The matches of ``offsets`` copies of ``pair`` on shifted grids (:func:`offset_copies`), put together by
+    :func:`merge_copies`; ``support_radius`` is in coarse voxels here (0.5: half a voxel).
 
     A translation of both clouds changes no distance between them, but it moves the voxel grids the backbone
     subsamples on (their origin is a multiple of the voxel size, ``preprocess``): each copy has other superpoints,
-    so other nodes to match. Every copy goes through :func:`sample_and_extract` with the same ``options`` (seed
-    included). Rows are those of the first copy, then the second's, ...; a superpoint pair found by two copies
-    (the same positions) is kept once, with the higher confidence. ``meta`` is the first copy's, plus
-    ``grid_offsets`` (the count) and ``offset_counts`` (matches per copy before that merge). ``offsets`` = 1 is
-    :func:`match_pair`."""
+    so other nodes to match. ``offsets`` = 1 is :func:`match_pair` (no support test: there is no other copy)."""
     offsets = int(offsets)
     if offsets < 1:
         raise ValueError(f"match_with_offsets needs offsets >= 1, got {offsets}")
     if offsets == 1:
         return match_pair(model, pair, **options)
     spacing = level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
-    parts, counts = [], []
-    for delta in grid_offsets(offsets, spacing):
-        shift = delta.to(device=pair.src.device, dtype=pair.src.dtype)
-        moved = dataclasses.replace(pair, src=pair.src + shift, tgt=pair.tgt + shift)
-        corr = match_pair(model, moved, **options)
-        counts.append(len(corr))
-        parts.append(Correspondences(corr.src_idx, corr.tgt_idx, corr.src_points - shift.to(corr.src_points),
-                                     corr.tgt_points - shift.to(corr.tgt_points), corr.confidence, corr.meta))
-    src_points = torch.cat([c.src_points for c in parts])
-    tgt_points = torch.cat([c.tgt_points for c in parts])
-    confidence = torch.cat([c.confidence for c in parts])
-    keep = _first_of_duplicates(torch.cat([src_points, tgt_points], dim=1), confidence)
-    meta = {**parts[0].meta, "grid_offsets": offsets, "offset_counts": counts}
-    return Correspondences(torch.cat([c.src_idx for c in parts])[keep], torch.cat([c.tgt_idx for c in parts])[keep],
-                           src_points[keep], tgt_points[keep], confidence[keep], meta)
+    return merge_copies(offset_copies(model, pair, offsets, **options), support=support,
+                        support_radius=float(support_radius) * spacing)
 
 
 def _first_of_duplicates(rows: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:

@@ -41,3 +41,22 @@ def test_command_writes_rows_per_pair_and_k(tmp_path, capsys):
     assert main(["--data", str(tmp_path / "val"), "--offsets", "0", "--out", str(out)]) == 2
     assert "--offsets" in capsys.readouterr().err
     assert main(["--data", str(tmp_path / "none"), "--weights", str(weights), "--out", str(out)]) == 2
+
+
+def test_support_settings_score_subsets_of_the_same_copies(tmp_path, capsys):
+    """--support: each K > 1 scored again with the matches enough other copies repeat, from the same copies (so a
+    setting's matches are a subset of its K's), one row per (pair, K, q), K = 1 once; bad fractions exit 2."""
+    weights = save_checkpoint(tmp_path / "tiny.pt", tiny_model())
+    (tmp_path / "val" / "4dm_a").mkdir(parents=True)
+    make_pair_npz(tmp_path / "val" / "4dm_a" / "pair.npz", n=400, seed=3)
+    out = tmp_path / "support.json"
+    assert main(["--data", str(tmp_path / "val"), "--offsets", "1,3", "--support", "0,1", "--support-radius", "4",
+                 "--weights", str(weights), "--out", str(out), "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert [r["setting"] for r in result["rows"]] == ["1", "3", "3/q1"]
+    assert list(result["summary"]["all"]) == ["1", "3", "3/q1"] and result["support_radius_voxels"] == 4.0
+    every, kept = result["rows"][1], result["rows"][2]
+    assert every["offset_counts"] == kept["offset_counts"] and kept["num_correspondences"] <= every["num_correspondences"]
+    assert every["seconds"] >= result["rows"][0]["seconds"] > 0  # K = 3 times its three copies, K = 1 its first
+    assert main(["--data", str(tmp_path / "val"), "--support", "2", "--out", str(out)]) == 2
+    assert "--support" in capsys.readouterr().err

@@ -165,6 +165,8 @@ def test_grid_cap_takes_the_seed_out_of_a_capped_cloud(weights, pair_path):
     ({"max_points": 0}, "matcher.max_points"),
     ({"cap": "farthest"}, "matcher.cap"),
     ({"grid_offsets": 0}, "matcher.grid_offsets"),
+    ({"grid_support": 1.5}, "matcher.grid_support"),
+    ({"grid_support_radius": 0.0}, "matcher.grid_support_radius"),
 ])
 def test_bad_options_raise_input_error(weights, options, where):
     with pytest.raises(InputError, match=where.replace(".", r"\.")):
@@ -275,6 +277,61 @@ def test_first_of_duplicates_against_a_slow_twin():
     assert _first_of_duplicates(rows[:0], conf[:0]).tolist() == []
 
 
+def test_grid_support_against_a_slow_twin():
+    """Chunked, vectorised support counts equal a loop over every pair of matches, on random matches of 5 copies
+    with exact repeats, near repeats and lone matches."""
+    from diffpcr.model import grid_support
+
+    rng = np.random.default_rng(4)
+    base = rng.uniform(0, 1, size=(60, 6))
+    rows, copy = [], []
+    for c in range(5):
+        pick = rng.random(60) < 0.6
+        rows.append(base[pick] + rng.normal(0, 0.02, size=(int(pick.sum()), 6)) * (c % 2))
+        copy += [c] * int(pick.sum())
+    rows = torch.from_numpy(np.concatenate(rows))
+    copy = torch.tensor(copy)
+    radius = 0.03
+    want = []
+    for i in range(len(rows)):
+        hit = set()
+        for j in range(len(rows)):
+            if int(copy[j]) != int(copy[i]) and float((rows[j, :3] - rows[i, :3]).norm()) < radius \
+                    and float((rows[j, 3:] - rows[i, 3:]).norm()) < radius:
+                hit.add(int(copy[j]))
+        want.append(len(hit))
+    for chunk in (7, 1024):
+        assert grid_support(rows[:, :3], rows[:, 3:], copy, radius, chunk=chunk).tolist() == want
+    assert grid_support(rows[:0, :3], rows[:0, 3:], copy[:0], radius).tolist() == []
+
+
+def test_merge_copies_keeps_what_enough_other_grids_repeat():
+    """Closed form: three copies; a match all three give (to within the radius), one two give, one only one
+    gives, and one whose source repeats but whose target does not. q = 1 keeps the first (once: the exact
+    repeat merged, the higher confidence kept), q = 0.5 the first two, q = 0 every distinct row."""
+    from diffpcr.model import merge_copies
+    from nonrigid.types import Correspondences
+
+    def copy(rows, conf):
+        pts = torch.tensor(rows, dtype=torch.float64)
+        return Correspondences(torch.arange(len(rows)), torch.arange(len(rows)), pts[:, :3], pts[:, 3:],
+                               torch.tensor(conf, dtype=torch.float64), {"matcher": "m"})
+
+    a, b, lone, half = [0, 0, 0, 1, 1, 1], [5, 0, 0, 6, 0, 0], [9, 9, 9, 3, 3, 3], [0, 5, 0, 2, 2, 2]
+    parts = [copy([a, b, lone, half], [0.5, 0.5, 0.9, 0.5]),
+             copy([a, [5.01, 0, 0, 6, 0, 0], [0, 5, 0, 8, 8, 8]], [0.7, 0.4, 0.5]),
+             copy([[0.01, 0, 0, 1, 1, 1.01]], [0.3])]
+    every = merge_copies(parts)
+    assert len(every) == 4 + 3 + 1 - 1 and "grid_support" not in every.meta  # a given twice exactly: once
+    assert every.meta["offset_counts"] == [4, 3, 1] and every.meta["grid_offsets"] == 3
+    full = merge_copies(parts, support=1.0, support_radius=0.05)
+    assert full.src_points.tolist() == [[0, 0, 0], [0.01, 0, 0]] and full.confidence.tolist() == [0.7, 0.3]
+    assert full.meta["grid_support"] == {"fraction": 1.0, "radius": 0.05, "copies_needed": 2, "given": 8, "kept": 3}
+    half_kept = merge_copies(parts, support=0.5, support_radius=0.05)
+    assert sorted(map(tuple, half_kept.src_points.tolist())) == [(0, 0, 0), (0.01, 0, 0), (5, 0, 0), (5.01, 0, 0)]
+    assert half_kept.meta["grid_support"]["copies_needed"] == 1
+
+
 def test_grid_offsets_option_matches_translated_copies_and_moves_them_back(weights, pair_path):
     """``grid_offsets`` K: the first rows are the pair's own matches, the k-th copy's rows are the matches of the
     pair translated by the k-th offset, moved back by it; 1 is the plain matcher."""
@@ -307,6 +364,31 @@ def test_grid_offsets_option_matches_translated_copies_and_moves_them_back(weigh
     for s, t in zip(second.src_points - shift, second.tgt_points - shift):  # every row of copy 2 is in the result
         assert float((rows - torch.cat([s, t])).abs().max(dim=1).values.min()) < 1e-6
     assert len(torch.unique(rows, dim=0)) == len(corr)  # no superpoint pair twice
+
+
+def test_grid_support_option_keeps_a_subset_of_the_shifted_grids_matches():
+    """The plugin option on the shipped weights and the demo pair (trained matches repeat across grids; an
+    untrained network's do not): the matches are those of the same copies without the test, minus the ones too
+    few other copies repeat; the radius is in coarse voxels; report.json's matcher info has both."""
+    from diffpcr.preprocess import level_grid_sizes
+    from nonrigid.demo import demo_pair_path
+
+    if not SHIPPED_WEIGHTS.is_file():
+        pytest.skip("no shipped weights in this checkout")
+    pair = load_4dmatch_npz(demo_pair_path())
+    options = {"steps": 2, "grid_offsets": 3}
+    every = build_matcher("diffpcr", options, seed=1).match(pair)
+    matcher = build_matcher("diffpcr", options | {"grid_support": 0.5, "grid_support_radius": 0.5}, seed=1)
+    assert matcher.info()["grid_support"] == 0.5 and matcher.info()["grid_support_radius"] == 0.5
+    kept = matcher.match(pair)
+    cfg = matcher.model.cfg.backbone
+    info = kept.meta["grid_support"]
+    assert info["radius"] == pytest.approx(0.5 * level_grid_sizes(cfg)[cfg.coarse_level])
+    assert info["copies_needed"] == 1
+    assert info["given"] == sum(kept.meta["offset_counts"]) and len(kept) <= info["kept"] <= info["given"]
+    rows = {tuple(r) for r in torch.cat([every.src_points, every.tgt_points], 1).tolist()}
+    assert 0 < len(kept) < len(every)
+    assert all(tuple(r) in rows for r in torch.cat([kept.src_points, kept.tgt_points], 1).tolist())
 
 
 def matcher_seed(pair):
