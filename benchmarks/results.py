@@ -106,7 +106,9 @@ class MatcherSetting:
     key: the row's id in results.json; label: its text on the page; steps: S reverse steps (0 = the Lepard
     matrix, ``oneshot``); init: "gaussian" or "backbone"; eta: DDIM η; ablation: use the checkpoint trained
     without timestep conditioning; grid_offsets: copies of the pair matched on shifted grids
-    (``diffpcr.model.match_with_offsets``; 1 = the pair alone, sampled from the pair's one encoding).
+    (``diffpcr.model.match_with_offsets``; 1 = the pair alone, sampled from the pair's one encoding); grid_support:
+    keep the matches that this fraction of the other copies repeat (the plugins' ``grid_support``, within their
+    default radius).
     """
 
     key: str
@@ -116,14 +118,17 @@ class MatcherSetting:
     eta: float = 0.0
     ablation: bool = False
     grid_offsets: int = 1
+    grid_support: float = 0.0
 
 
 def _setting_id(setting: MatcherSetting) -> dict:
-    """The setting as it enters a row's cache key: its fields, ``grid_offsets`` only when it is not 1 (so the rows
-    cached before that field existed keep their keys)."""
+    """The setting as it enters a row's cache key: its fields, ``grid_offsets`` only when it is not 1 and
+    ``grid_support`` only when it is not 0 (so the rows cached before those fields existed keep their keys)."""
     fields = dataclasses.asdict(setting)
     if fields["grid_offsets"] == 1:
         del fields["grid_offsets"]
+    if not fields["grid_support"]:
+        del fields["grid_support"]
     return fields
 
 
@@ -139,6 +144,11 @@ class PipelineRowSpec:
 
 GRID_OFFSETS = 4
 """The ``matcher.grid_offsets`` of the matcher table's shifted-grids row (docs/DIFFPCR.md, "More matches")."""
+
+SUPPORTED = (16, 0.45)
+"""``matcher.grid_offsets`` and ``matcher.grid_support`` of the matcher table's row of matches the grids agree on:
+the highest IR + NFMR of the settings scored on the 35 validation pairs (docs/grid_support.json; docs/DIFFPCR.md,
+"Matches the grids agree on")."""
 
 
 def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSetting]:
@@ -161,6 +171,12 @@ def matcher_settings(steps_list: tuple[int, ...] | list[int]) -> list[MatcherSet
             # its one-shot twin, so the two heads are also compared with the plugins' default matching
             MatcherSetting(f"oneshot_offsets{GRID_OFFSETS}", f"oneshot (0 steps), {GRID_OFFSETS} grid offsets", 0,
                            grid_offsets=GRID_OFFSETS)]
+    k, q = SUPPORTED
+    out += [MatcherSetting(f"diffpcr_s{s}_backbone_offsets{k}_support{q:g}",
+                           f"diffpcr S={s}, backbone init, {k} grid offsets, support {q:g}", s, init="backbone",
+                           grid_offsets=k, grid_support=q),
+            MatcherSetting(f"oneshot_offsets{k}_support{q:g}", f"oneshot (0 steps), {k} grid offsets, support {q:g}",
+                           0, grid_offsets=k, grid_support=q)]
     return out
 
 
@@ -421,11 +437,13 @@ def _sample_and_extract(model, coarse, pair, setting: MatcherSetting, seed: int,
 def _match_with_offsets(model, pair, setting: MatcherSetting, seed: int, device: torch.device):
     """A shifted-grids setting: ``diffpcr.model.match_with_offsets``, the plugins' path for ``grid_offsets`` > 1.
     (corr, seconds of the whole call)."""
+    from diffpcr.matcher import MatcherOptions
     from diffpcr.model import match_with_offsets
 
     t0 = time.perf_counter()
-    corr = match_with_offsets(model, pair, setting.grid_offsets, steps=setting.steps, eta=setting.eta,
-                              init=setting.init, seed=int(seed))
+    corr = match_with_offsets(model, pair, setting.grid_offsets, support=setting.grid_support,
+                              support_radius=MatcherOptions().grid_support_radius, steps=setting.steps,
+                              eta=setting.eta, init=setting.init, seed=int(seed))
     synchronize(device)
     return corr, time.perf_counter() - t0
 
@@ -1104,13 +1122,15 @@ def check_claims(results: dict) -> list[str]:
                 if a is not None and b is not None:
                     lines.append(f"{what} {metric} > oneshot {metric} on {name}: {'yes' if a > b else 'no'} "
                                  f"({a:.2f} vs {b:.2f})")
-        g = GRID_OFFSETS  # the two heads as the plugins match by default: both on shifted grids
-        for metric in ("IR", "NFMR"):
-            a = _summary(sections, name, "matcher", f"diffpcr_s{s}_backbone_offsets{g}").get(metric)
-            b = _summary(sections, name, "matcher", f"oneshot_offsets{g}").get(metric)
-            if a is not None and b is not None:
-                lines.append(f"diffpcr(S={s}, backbone init, {g} grid offsets) {metric} > oneshot ({g} grid offsets) "
-                             f"{metric} on {name}: {'yes' if a > b else 'no'} ({a:.2f} vs {b:.2f})")
+        g, (k, q) = GRID_OFFSETS, SUPPORTED  # the two heads on shifted grids (the plugins' default), and filtered
+        for suffix, what in ((f"offsets{g}", f"{g} grid offsets"),
+                             (f"offsets{k}_support{q:g}", f"{k} grid offsets, support {q:g}")):
+            for metric in ("IR", "NFMR"):
+                a = _summary(sections, name, "matcher", f"diffpcr_s{s}_backbone_{suffix}").get(metric)
+                b = _summary(sections, name, "matcher", f"oneshot_{suffix}").get(metric)
+                if a is not None and b is not None:
+                    lines.append(f"diffpcr(S={s}, backbone init, {what}) {metric} > oneshot ({what}) "
+                                 f"{metric} on {name}: {'yes' if a > b else 'no'} ({a:.2f} vs {b:.2f})")
         for suffix, what in (("", ""), ("_backbone", ", backbone init")):
             for metric in ("IR", "NFMR"):
                 diff = paired_difference(sections[name]["matcher"], f"diffpcr_s50{suffix}", f"diffpcr_s{s}{suffix}",

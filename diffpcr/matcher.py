@@ -81,6 +81,15 @@ class MatcherOptions:
     grid_support_radius: float = 0.5
     """The radius of ``grid_support``, in coarse voxels (0.5: 0.04 m for the shipped weights)."""
 
+    def decisive(self) -> dict:
+        """The options as they decide the matches (``nonrigid.evaluation.defaults_digest`` keys cached rows by
+        them): every field, except the support test's two while it is off, when they change nothing; so rows
+        cached before those fields existed keep their keys."""
+        fields = dataclasses.asdict(self)
+        if not fields["grid_support"]:
+            del fields["grid_support"], fields["grid_support_radius"]
+        return fields
+
 
 def default_weights() -> Path:
     """The shipped weights file; InputError when the package ships none yet."""

@@ -124,7 +124,8 @@ def defaults_digest() -> str:
     """Changes whenever a code default that decides a pipeline result changes (the NDP config's defaults and its
     presets, the pruner's settings, the Diff-PCR matcher plugins' options, the pipeline's defaults): part of every
     cached row's key. The NDP defaults were missing from it until 2026-12-23 (a change of a dataclass default alone,
-    the choice's ratios, kept the cached rows of the old one), the matcher's options until 2026-12-25."""
+    the choice's ratios, kept the cached rows of the old one), the matcher's options until 2026-12-25 (those that
+    decide the matches: ``MatcherOptions.decisive``)."""
     import dataclasses
     import hashlib
 
@@ -136,7 +137,7 @@ def defaults_digest() -> str:
 
     text = json.dumps({"presets": PRESETS, "ndp": NDPConfig().to_dict(),
                        "pruner": dataclasses.asdict(ConsistencyConfig()),
-                       "matcher": dataclasses.asdict(diffpcr_matcher.MatcherOptions()),
+                       "matcher": diffpcr_matcher.MatcherOptions().decisive(),
                        "pipeline": DEFAULT_CONFIG}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

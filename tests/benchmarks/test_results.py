@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from diffpcr.model import save_checkpoint
-from benchmarks.results import (CACTUS_POSE_PAIRS, GRID_OFFSETS, REFERENCE_STEPS, SECTIONS, cactus_pose_pairs,
-                                check_claims, matcher_settings, paired_difference, pipeline_row_specs, render_page,
-                                selection_record)
+from benchmarks.results import (CACTUS_POSE_PAIRS, GRID_OFFSETS, REFERENCE_STEPS, SECTIONS, SUPPORTED,
+                                cactus_pose_pairs, check_claims, matcher_settings, paired_difference,
+                                pipeline_row_specs, render_page, selection_record)
 from nonrigid.cli import main
 from nonrigid.errors import InputError
 from nonrigid.io import load_4dmatch_npz
@@ -161,8 +161,10 @@ def test_shifted_grids_row_matches_more_and_keeps_the_old_rows_keys(page):
     rows = [r for r in matcher["rows"] if r["setting"] == key]
     assert rows and all(r["encode_s"] is None and r["seconds"] > 0 for r in rows)
     plain = MatcherSetting("diffpcr_s20", "diffpcr S=20", 20)
-    assert _setting_id(plain) == {k: v for k, v in dataclasses.asdict(plain).items() if k != "grid_offsets"}
+    assert _setting_id(plain) == {k: v for k, v in dataclasses.asdict(plain).items()
+                                  if k not in ("grid_offsets", "grid_support")}
     assert _setting_id(dataclasses.replace(plain, grid_offsets=4))["grid_offsets"] == 4
+    assert _setting_id(dataclasses.replace(plain, grid_offsets=4, grid_support=0.5))["grid_support"] == 0.5
 
 
 def test_pipeline_labels_name_the_plugins_default_grid_offsets(monkeypatch):
@@ -397,6 +399,13 @@ def test_claims_follow_the_numbers():
         "(45.00 vs 46.00)",
         f"diffpcr(S={s}, backbone init, {g} grid offsets) NFMR > oneshot ({g} grid offsets) NFMR on 4dmatch: yes "
         "(58.00 vs 55.00)"]
+    k, q = SUPPORTED
+    agreed = _results_with({f"oneshot_offsets{k}_support{q:g}": (60.0, 61.0),
+                            f"diffpcr_s{s}_backbone_offsets{k}_support{q:g}": (62.0, 60.0)}, {})
+    what = f"{k} grid offsets, support {q:g}"
+    assert check_claims(agreed) == [
+        f"diffpcr(S={s}, backbone init, {what}) IR > oneshot ({what}) IR on 4dmatch: yes (62.00 vs 60.00)",
+        f"diffpcr(S={s}, backbone init, {what}) NFMR > oneshot ({what}) NFMR on 4dmatch: no (60.00 vs 61.00)"]
     # S=50 against S=20 on the same three pairs: IR lower by 1, 2 and 2.5 points (paired), NFMR 1 point higher
     rows = [{"setting": k, "pair": f"p{i}", "status": "ok", "IR": ir, "NFMR": nfmr}
             for i, (a, b) in enumerate(((55.0, 54.0), (50.0, 48.0), (60.0, 57.5)))
@@ -538,9 +547,17 @@ def test_defaults_digest_follows_the_matcher_options(monkeypatch):
     from nonrigid.evaluation import defaults_digest as _defaults_digest
 
     before = _defaults_digest()
-    more = dataclasses.make_dataclass("MatcherOptions", [("grid_offsets", int, 4)],
-                                      bases=(diffpcr.matcher.MatcherOptions,))
-    monkeypatch.setattr(diffpcr.matcher, "MatcherOptions", more)
-    assert _defaults_digest() != before
-    monkeypatch.undo()
+
+    def digest_with(**defaults):
+        fields = [(name, type(value), value) for name, value in defaults.items()]
+        monkeypatch.setattr(diffpcr.matcher, "MatcherOptions", dataclasses.make_dataclass(
+            "MatcherOptions", fields, bases=(diffpcr.matcher.MatcherOptions,)))
+        digest = _defaults_digest()
+        monkeypatch.undo()
+        return digest
+
+    assert digest_with(grid_offsets=diffpcr.matcher.MatcherOptions().grid_offsets + 4) != before
+    # the support test's radius decides nothing while the test is off; a support on re-keys
+    assert digest_with(grid_support_radius=2.0) == before
+    assert digest_with(grid_support=0.45) != before
     assert _defaults_digest() == before
