@@ -107,7 +107,9 @@ def test_matcher_plugins_take_the_one_path(model, pair):
     from diffpcr.matcher import DiffPCRMatcher, OneShotMatcher
 
     for cls, options, steps in ((DiffPCRMatcher, {"steps": 2, "init": "backbone"}, 2), (OneShotMatcher, {}, 0)):
-        matcher = cls({"weights": str(WEIGHTS), "max_points": CAP, **options}, device="cpu", seed=1)
+        # one grid: the old path matched the pair alone (the shifted copies are checked in test_matcher.py)
+        matcher = cls({"weights": str(WEIGHTS), "max_points": CAP, "grid_offsets": 1, **options}, device="cpu",
+                      seed=1)
         old, _ = old_path(matcher.model, pair, steps=steps, init=options.get("init"), seed=pair_seed(pair.name, 1))
         assert_same(matcher.match(pair), old)
 
