@@ -43,8 +43,7 @@ def evaluate(root: str | Path, offsets: list, weights: Optional[str] = None, see
              support_radius: float = 0.5) -> list:
     """One row per (pair, K, q): {pair, group, offsets, support, setting, IR, NFMR, num_correspondences,
     offset_counts, seconds}."""
-    from diffpcr.model import merge_copies, offset_copies
-    from diffpcr.preprocess import level_grid_sizes
+    from diffpcr.model import coarse_voxel_size, merge_copies, offset_copies
     from nonrigid.io import load_4dmatch_npz
     from nonrigid.pipeline import correspondence_metrics
     from nonrigid.registry import build_matcher
@@ -56,8 +55,7 @@ def evaluate(root: str | Path, offsets: list, weights: Optional[str] = None, see
         raise InputError(root, "no .npz pairs found")
     options = {} if weights is None else {"weights": str(weights)}
     matcher = build_matcher("diffpcr", {**options, "grid_offsets": 1}, seed=seed)
-    cfg = matcher.model.cfg.backbone
-    radius = float(support_radius) * level_grid_sizes(cfg)[cfg.coarse_level]
+    radius = float(support_radius) * coarse_voxel_size(matcher.model)
     rows = []
     for path in pairs:
         pair = load_4dmatch_npz(path)
@@ -67,20 +65,17 @@ def evaluate(root: str | Path, offsets: list, weights: Optional[str] = None, see
             parts += offset_copies(matcher.model, pair, k + 1, start=k, **matcher.match_kwargs(pair))
             seconds.append(time.perf_counter() - t0)
         for k in offsets:
-            for q in supports:
+            for q in (supports if k > 1 else (0.0,)):  # one copy: no other grid to repeat a match
                 t0 = time.perf_counter()
                 corr = parts[0] if k == 1 else merge_copies(parts[:k], support=float(q), support_radius=radius)
                 took = sum(seconds[:k]) + time.perf_counter() - t0
                 row = {"pair": str(path.relative_to(root)), "group": _group(root, path), "offsets": int(k),
-                       "support": float(q) if k > 1 else 0.0, "setting": _setting(k, q if k > 1 else 0.0),
-                       **correspondence_metrics(pair, corr), "offset_counts": corr.meta.get("offset_counts"),
-                       "seconds": took}
+                       "support": float(q), "setting": _setting(k, q), **correspondence_metrics(pair, corr),
+                       "offset_counts": corr.meta.get("offset_counts"), "seconds": took}
                 rows.append(row)
                 if not quiet:
                     print(f"  {row['pair']} K={k} q={q:g}: IR {row['IR']:.1f}% NFMR {row['NFMR']:.1f}% "
                           f"{row['num_correspondences']} matches ({took:.2f} s)", flush=True)
-                if k == 1:
-                    break  # one copy: no other grid to repeat a match
     return rows
 
 

@@ -63,6 +63,7 @@ __all__ = [
     "match_pair",
     "grid_offsets",
     "match_with_offsets",
+    "coarse_voxel_size",
     "offset_copies",
     "merge_copies",
     "grid_support",
@@ -513,6 +514,12 @@ def grid_offsets(count: int, spacing: float) -> torch.Tensor:
     return torch.tensor(rows, dtype=torch.float64) * float(spacing)
 
 
+def coarse_voxel_size(model: DiffPCR) -> float:
+    """The voxel size of the model's coarse level: the spacing of its superpoints, the unit of the grid offsets
+    and of ``grid_support_radius``."""
+    return level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
+
+
 def offset_copies(model: DiffPCR, pair: PointCloudPair, offsets: int, start: int = 0,
                   **options) -> list[Correspondences]:
     """The matches of copies ``start`` .. ``offsets`` − 1 of ``pair``, the k-th translated as a whole by the k-th
@@ -522,9 +529,8 @@ def offset_copies(model: DiffPCR, pair: PointCloudPair, offsets: int, start: int
     offsets = int(offsets)
     if offsets < 1 or not 0 <= int(start) < offsets:
         raise ValueError(f"offset_copies needs offsets >= 1 and 0 <= start < offsets, got {offsets}, {start}")
-    spacing = level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
     parts = []
-    for delta in grid_offsets(offsets, spacing)[int(start):]:
+    for delta in grid_offsets(offsets, coarse_voxel_size(model))[int(start):]:
         shift = delta.to(device=pair.src.device, dtype=pair.src.dtype)
         moved = dataclasses.replace(pair, src=pair.src + shift, tgt=pair.tgt + shift)
         corr = match_pair(model, moved, **options)
@@ -596,9 +602,8 @@ def match_with_offsets(model: DiffPCR, pair: PointCloudPair, offsets: int, suppo
         raise ValueError(f"match_with_offsets needs offsets >= 1, got {offsets}")
     if offsets == 1:
         return match_pair(model, pair, **options)
-    spacing = level_grid_sizes(model.cfg.backbone)[model.cfg.backbone.coarse_level]
     return merge_copies(offset_copies(model, pair, offsets, **options), support=support,
-                        support_radius=float(support_radius) * spacing)
+                        support_radius=float(support_radius) * coarse_voxel_size(model))
 
 
 def _first_of_duplicates(rows: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
